@@ -40,7 +40,10 @@ fn policy(config: &Path) -> Policy {
     let cfg = ConfigFile::from_toml(&text, &config.display().to_string()).expect("config parses");
     let dev = candle_core::Device::Cpu;
     let (model, varmap, enc) = build_from_file(&cfg.model, &cfg.weights, 0, &dev).expect("model");
-    Policy::new(model, varmap, enc, dev)
+    // Random weights: no data statistics to scale by.
+    let norm =
+        fram::data::normalize::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
+    Policy::new(model, varmap, enc, dev, norm).expect("policy")
 }
 
 fn deploy_config(replay: &Path, sims: &[SimController]) -> DeployConfig {

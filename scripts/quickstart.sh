@@ -30,3 +30,8 @@ echo "labels:     $OUT/labels/ (previews in $OUT/labels/previews/, $OUT/demo_0_t
 echo "training:   $OUT/run/metrics.jsonl, $OUT/run/curves.png"
 echo "checkpoint: $OUT/run/checkpoints/last/model (EMA weights; load with fram::policy::Policy)"
 echo "evaluation: $OUT/eval/summary.md, $OUT/eval/episodes.jsonl, video in $OUT/eval/videos/"
+echo
+echo "What the success rate means: a few minutes of CPU training of the tiny model on 3 demos is a"
+echo "smoke run of the whole pipeline; it is not expected to succeed (0 % is the normal result)."
+echo "For a policy that learns a task on this CPU, run bash scripts/experiments/cpu-libero-spatial.sh"
+echo "(about 3 h on 2 cores; its figures are in README.md, section 'A policy that learns')."

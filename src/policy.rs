@@ -2,7 +2,8 @@
 //! frozen text encoder), preprocess observations exactly as in training, cache instruction
 //! embeddings, and sample H-step action chunks by flow matching. Besides the actions it returns
 //! the predicted trajectory of every view and the positions the local features were read from,
-//! for pictures and videos.
+//! for pictures and videos. States are normalised and actions un-normalised here with the
+//! checkpoint's statistics ([`crate::data::normalize`]): callers see robot units only.
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -10,6 +11,7 @@ use candle_nn::VarMap;
 use image::RgbImage;
 
 use crate::data::batch::image_to_chw;
+use crate::data::normalize::Normalization;
 use crate::model::checkpoint::{self, CheckpointError, CheckpointMeta, WeightSourceSpec};
 use crate::model::hub::{load_text_encoder, LoadError};
 use crate::model::siglip_text::{TextEncoder, TextError};
@@ -27,6 +29,8 @@ pub enum PolicyError {
     Text(#[from] TextError),
     #[error("checkpoint text_weights: {0}")]
     Spec(String),
+    #[error("{0}")]
+    Normalization(String),
     #[error("observation {index}: {reason}")]
     Observation { index: usize, reason: String },
     #[error("model: {0}")]
@@ -43,9 +47,10 @@ pub struct PolicyObservation<'a> {
 /// One predicted chunk.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PolicyOutput {
-    /// H steps × d_a, as integrated by the flow; the gripper (last dimension) is a continuous value.
+    /// H steps × d_a in robot units (un-normalised), as integrated by the flow; the gripper
+    /// dimensions are continuous values.
     pub raw_actions: Vec<Vec<f32>>,
-    /// The same with the gripper replaced by its sign (±1), as executed.
+    /// The same with every arm's gripper replaced by its sign (±1), as executed.
     pub actions: Vec<Vec<f32>>,
     /// Per view: K points [u, v, d, o(6)] (empty for −Traj).
     pub trajectories: Vec<Vec<[f32; 9]>>,
@@ -85,23 +90,49 @@ pub struct Policy {
     text: TextEncoder,
     device: Device,
     meta: Option<CheckpointMeta>,
+    norm: Normalization,
 }
 
 impl Policy {
-    /// Wrap a model (e.g. straight from training) and its text encoder.
-    pub fn new(model: Fram, varmap: VarMap, text: TextEncoder, device: Device) -> Self {
-        Self {
+    /// Wrap a model (e.g. straight from training), its text encoder and the statistics it was
+    /// trained with.
+    pub fn new(
+        model: Fram,
+        varmap: VarMap,
+        text: TextEncoder,
+        device: Device,
+        norm: Normalization,
+    ) -> Result<Self, PolicyError> {
+        let cfg = model.config();
+        norm.check(cfg.action_dim, cfg.state_dim)
+            .map_err(PolicyError::Normalization)?;
+        Ok(Self {
             model,
             _varmap: varmap,
             text,
             device,
             meta: None,
-        }
+            norm,
+        })
     }
 
     /// Load `NAME.safetensors` + `NAME.json` and the text encoder they reference.
     pub fn from_checkpoint(name: &Path, device: &Device) -> Result<Self, PolicyError> {
         let (model, varmap, meta) = checkpoint::load(name, device)?;
+        let (_, json) = checkpoint::paths(name);
+        let norm = match &meta.normalization {
+            Some(n) => n.clone(),
+            None => {
+                return Err(PolicyError::Normalization(format!(
+                    "{}: the checkpoint has no action/state statistics (`normalization`), so its \
+                     actions cannot be put into robot units; it was written before training \
+                     normalised its data: retrain it with this fram-train",
+                    json.display()
+                )))
+            }
+        };
+        norm.check(meta.model.action_dim, meta.model.state_dim)
+            .map_err(|e| PolicyError::Normalization(format!("{}: {e}", json.display())))?;
         let spec = checkpoint::resolve_relative(&meta.text_weights, name);
         let text = text_encoder(&spec, &meta.model, device)?;
         Ok(Self {
@@ -110,11 +141,26 @@ impl Policy {
             text,
             device: device.clone(),
             meta: Some(meta),
+            norm,
         })
     }
 
     pub fn config(&self) -> &FramConfig {
         self.model.config()
+    }
+
+    /// The statistics actions and states are scaled by.
+    pub fn normalization(&self) -> &Normalization {
+        &self.norm
+    }
+
+    /// The side at which the training images were stored, when the checkpoint records it: an
+    /// evaluator renders at this size so the model sees pixels made as in training.
+    pub fn training_image_size(&self) -> Option<usize> {
+        self.meta
+            .as_ref()
+            .and_then(|m| m.images.as_ref())
+            .and_then(|i| i.native_size)
     }
 
     /// The checkpoint description, when loaded from one.
@@ -197,7 +243,9 @@ impl Policy {
             for img in &o.images {
                 pixels.extend(image_to_chw(img, s));
             }
+            let at = state.len();
             state.extend_from_slice(o.state);
+            self.norm.state.normalize(&mut state[at..]);
         }
         let images = Tensor::from_vec(pixels, (b, v, 3, s, s), &self.device)?;
         let state = Tensor::from_vec(state, (b, cfg.state_dim), &self.device)?;
@@ -213,7 +261,11 @@ impl Policy {
             },
             &noise,
         )?;
-        let a: Vec<Vec<Vec<f32>>> = a.to_vec3()?;
+        let mut a: Vec<Vec<Vec<f32>>> = a.to_vec3()?;
+        for step in a.iter_mut().flatten() {
+            self.norm.action.denormalize(step);
+        }
+        let grip = &self.norm.gripper_dims;
         // Ẑ_t as (B, V, K, 9) floats.
         let traj: Option<(Vec<f32>, usize, usize)> = match &cond.traj {
             Some(z) => {
@@ -230,8 +282,10 @@ impl Policy {
                 .iter()
                 .map(|step| {
                     let mut s = step.clone();
-                    if let Some(g) = s.last_mut() {
-                        *g = if *g >= 0.0 { 1.0 } else { -1.0 };
+                    for &g in grip {
+                        if let Some(x) = s.get_mut(g) {
+                            *x = if *x >= 0.0 { 1.0 } else { -1.0 };
+                        }
                     }
                     s
                 })

@@ -25,6 +25,11 @@ fn tiny_checkpoint(dir: &Path) -> PathBuf {
     let name = dir.join("tiny");
     let meta = CheckpointMeta {
         format: checkpoint::FORMAT.into(),
+        normalization: Some(fram::data::normalize::Normalization::identity(
+            cfg.action_dim,
+            cfg.state_dim,
+        )),
+        images: None,
         model: cfg,
         text_weights: WeightSourceSpec::random(0),
         info: Default::default(),
@@ -328,4 +333,51 @@ fn libero_plus_runs_what_its_assets_allow_and_reports_the_rest_unavailable() {
         table.contains("Sensor Noise") && table.contains("3 episodes unavailable"),
         "{table}"
     );
+}
+
+#[test]
+fn eval_worker_and_replay_writer_give_the_model_identical_inputs_for_one_state() {
+    // The scene of the fixture's demo_0 at frame 0, rendered at 64 px two ways: by the
+    // evaluation worker (the task environment reset to that MuJoCo state) and by the replay
+    // writer (re-rendered file, read back by the training dataset's reader).
+    const S: usize = 64;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let dst = tmp.path().join("replayed.hdf5");
+    run(eval_bin()
+        .arg("replay")
+        .arg("--demos")
+        .arg(fixture())
+        .args(["--only", "demo_0", "--render", "64"])
+        .arg("--out")
+        .arg(&dst));
+    let file = fram::data::libero::LiberoFile::open(&dst).expect("replayed file");
+    assert_eq!(
+        file.obs_alignment("demo_0").expect("alignment"),
+        fram::data::libero::ObsAlignment::BeforeAction
+    );
+    let src = fram::data::libero::LiberoFile::open(&fixture()).expect("fixture");
+    let (states, sc) = src.read_states("demo_0").expect("states");
+
+    let mut setup = fram::sim::worker::WorkerSetup::locate(None, None).expect("simulator venv");
+    setup.log_dir = Some(tmp.path().to_path_buf());
+    let mut w = fram::sim::worker::Worker::spawn(&setup, 0).expect("worker");
+    w.open_task("libero_spatial", 0, S, 0).expect("open task");
+    let obs = w.reset_state(&states[..sc], false).expect("reset");
+    for (view, camera) in [
+        ("agentview", "agentview"),
+        ("eye_in_hand", "robot0_eye_in_hand"),
+    ] {
+        let live = obs.last_image(camera).expect("rendered view");
+        let stored = file.read_frame("demo_0", view, 0).expect("frame");
+        let a = fram::data::batch::image_to_chw(live, S);
+        let b = fram::data::batch::image_to_chw(&stored, S);
+        assert_eq!(a.len(), 3 * S * S);
+        let max = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert_eq!(max, 0.0, "{view}: model inputs differ by up to {max}");
+    }
+    w.close();
 }

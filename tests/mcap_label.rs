@@ -26,6 +26,9 @@ const K: [f64; 9] = [210.0, 0.0, 161.0, 0.0, 208.0, 119.0, 0.0, 0.0, 1.0];
 const D: [f64; 5] = [-0.08, 0.01, 0.001, -0.0005, 0.0];
 const INSTRUCTION: &str = "stack the three cups in order, blue on top";
 
+#[path = "common/norm.rs"]
+mod norm;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -710,6 +713,32 @@ fn fram_train_trains_on_the_labelled_recording() {
     for key in ["total", "fm", "kp"] {
         let v = last[key].as_f64().expect(key);
         assert!(v.is_finite() && v > 0.0, "{key}: {last}");
+    }
+
+    // After normalisation every motion dimension of both arms is at unit scale (raw UR5e
+    // actions are ≈ 1e-3 m or rad per frame); the grippers stay ±1.
+    let views = vec!["left_wrist".to_string(), "right_wrist".to_string()];
+    let ds = fram::data::dataset::Dataset::open(
+        std::slice::from_ref(&data),
+        None,
+        &fram::data::dataset::Expect {
+            k: 16,
+            horizon: 16,
+            views: &views,
+            action_dim: 14,
+            state_dim: 20,
+        },
+        1,
+    )
+    .expect("dataset");
+    assert_eq!(ds.normalization().gripper_dims, vec![6, 13]);
+    for (c, (sd, lo, hi)) in norm::normalized_action_stats(&ds).into_iter().enumerate() {
+        if c == 6 || c == 13 {
+            assert!(lo >= -1.0 && hi <= 1.0, "gripper dim {c}: [{lo}, {hi}]");
+            continue;
+        }
+        assert!(hi - lo < 0.1, "dim {c}: raw range [{lo}, {hi}]");
+        assert!((0.5..=2.0).contains(&sd), "dim {c}: normalised std {sd}");
     }
 
     // The same data refuses a model with LIBERO's shapes, naming both.

@@ -189,6 +189,12 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         model: cfg.clone(),
         text_weights: checkpoint::WeightSourceSpec::hub("google/siglip-base-patch16-224", "main"),
         info: Default::default(),
+        // An untrained model: no data statistics to scale by.
+        normalization: Some(fram::data::normalize::Normalization::identity(
+            cfg.action_dim,
+            cfg.state_dim,
+        )),
+        images: None,
     };
     checkpoint::save(&vm, &meta, &name).expect("save");
     let (m2, _, meta2) = checkpoint::load(&name, &Device::Cpu).expect("load");

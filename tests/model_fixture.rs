@@ -130,6 +130,12 @@ fn tiny_model_overfits_a_fixture_batch_and_serves_it() {
         model: cfg.clone(),
         text_weights: WeightSourceSpec::random(0),
         info: Default::default(),
+        // An untrained model: no data statistics to scale by.
+        normalization: Some(fram::data::normalize::Normalization::identity(
+            cfg.action_dim,
+            cfg.state_dim,
+        )),
+        images: None,
     };
     checkpoint::save(&varmap, &meta, &name).expect("save");
     let policy = Policy::from_checkpoint(&name, &dev).expect("policy");

@@ -97,6 +97,12 @@ fn config_weights_load_into_the_model() {
         model: cfg.clone(),
         text_weights: embedded,
         info: Default::default(),
+        // An untrained model: no data statistics to scale by.
+        normalization: Some(fram::data::normalize::Normalization::identity(
+            cfg.action_dim,
+            cfg.state_dim,
+        )),
+        images: None,
     };
     checkpoint::save(&varmap, &meta, &name).expect("save");
 

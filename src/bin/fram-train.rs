@@ -181,14 +181,38 @@ fn init(config: &Path, out: &Path, seed: u64) -> Result<ExitCode> {
     if weights.exists() {
         bail!("{} exists; choose another --out", weights.display());
     }
-    let (_, varmap, _) =
-        fram::policy::build_from_file(&file.model, &file.weights, seed, &Device::Cpu)
-            .context("building the model")?;
+    let m = &file.model;
+    // The statistics come from the config's data, as training would compute them.
+    let ds = fram::data::dataset::Dataset::open(
+        &file.data.demos,
+        file.data.labels.as_deref(),
+        &fram::data::dataset::Expect {
+            k: m.k,
+            horizon: m.horizon,
+            views: &m.views,
+            action_dim: m.action_dim,
+            state_dim: m.state_dim,
+        },
+        file.train.val_episodes_per_task,
+    )
+    .with_context(|| {
+        format!(
+            "{}: `init` computes the action/state statistics from the config's [data] (label it first)",
+            config.display()
+        )
+    })?;
+    let (_, varmap, _) = fram::policy::build_from_file(m, &file.weights, seed, &Device::Cpu)
+        .context("building the model")?;
     let meta = fram::model::checkpoint::CheckpointMeta {
         format: fram::model::checkpoint::FORMAT.into(),
-        model: file.model.clone(),
+        model: m.clone(),
         text_weights: file.weights.text.clone(),
         info: Default::default(),
+        normalization: Some(ds.normalization().clone()),
+        images: Some(fram::model::checkpoint::ImageProvenance {
+            native_size: ds.native_image_size(),
+            model_size: m.image_size,
+        }),
     };
     fram::model::checkpoint::save(&varmap, &meta, out)
         .with_context(|| format!("writing {}", out.display()))?;

@@ -13,7 +13,8 @@ use rayon::prelude::*;
 use crate::data::augment::{self, AugmentConfig};
 use crate::data::batch::{action_chunk, image_to_chw, BatchData};
 use crate::data::labels_file::{staleness, DemoLabels, LabelReader};
-use crate::data::libero::{DataError, LiberoFile};
+use crate::data::libero::{DataError, LiberoFile, ObsAlignment};
+use crate::data::normalize::Normalization;
 use crate::data::robot_demos;
 use crate::data::task;
 use crate::label::job::{combine_hashes, output_path};
@@ -52,6 +53,9 @@ struct Demo {
     /// Flat `[T, action_dim]`, row-major.
     actions: Vec<f64>,
     action_dim: usize,
+    /// 1 when `obs[t]` was recorded after `actions[t]` (official LIBERO files): frame t's chunk
+    /// starts at `actions[t + 1]` and the last frame is not a sample.
+    action_offset: usize,
     labels: DemoLabels,
 }
 
@@ -99,6 +103,8 @@ pub struct Dataset {
     view_names: Vec<String>,
     state_dim: usize,
     action_dim: usize,
+    norm: Normalization,
+    native_size: Option<usize>,
 }
 
 /// Expand files and directories into demo files (as `fram-label` does).
@@ -179,13 +185,20 @@ impl Dataset {
             let mut hashes = Vec::with_capacity(names.len());
             for n in &names {
                 // Flat actions with their width, and the demo's pose hash.
-                let (actions, cols, hash) = match kind {
+                let (actions, cols, hash, action_offset) = match kind {
                     Kind::Libero => {
                         let poses = file.read_poses(n)?;
                         let actions: Vec<f64> = poses.actions.iter().flatten().copied().collect();
-                        (actions, 7, poses.pose_hash())
+                        let offset = match file.obs_alignment(n)? {
+                            ObsAlignment::BeforeAction => 0,
+                            ObsAlignment::AfterAction => 1,
+                        };
+                        (actions, 7, poses.pose_hash(), offset)
                     }
-                    Kind::Robot => robot_demos::read_actions(&file, n)?,
+                    Kind::Robot => {
+                        let (a, c, h) = robot_demos::read_actions(&file, n)?;
+                        (a, c, h, 0)
+                    }
                 };
                 let frames = actions.len() / cols;
                 if cols != expect.action_dim || frames == 0 {
@@ -217,6 +230,7 @@ impl Dataset {
                     frames,
                     actions,
                     action_dim: cols,
+                    action_offset,
                     labels,
                 });
             }
@@ -227,7 +241,7 @@ impl Dataset {
             let n_train = loaded.len() - val_per_task;
             for (di, d) in loaded.iter().enumerate() {
                 let dest = if di < n_train { &mut train } else { &mut val };
-                for t in 0..d.frames {
+                for t in 0..d.frames.saturating_sub(d.action_offset) {
                     dest.push(SampleRef {
                         source: si as u32,
                         demo: di as u32,
@@ -245,10 +259,14 @@ impl Dataset {
                 demos: loaded,
             });
         }
+        let norm = normalization_of(&sources, &train, expect);
+        let native_size = native_image_size(&sources, &expect.views.to_vec())?;
         Ok(Self {
             sources,
             train,
             val,
+            norm,
+            native_size,
             k: expect.k,
             horizon: expect.horizon,
             views: expect.views.len(),
@@ -256,6 +274,38 @@ impl Dataset {
             state_dim: expect.state_dim,
             action_dim: expect.action_dim,
         })
+    }
+
+    /// Per-dimension action and state statistics of the training split (see
+    /// [`crate::data::normalize`]).
+    pub fn normalization(&self) -> &Normalization {
+        &self.norm
+    }
+
+    /// The side of the stored images, when every file and view has the same square size
+    /// (`None` for mixed sizes).
+    pub fn native_image_size(&self) -> Option<usize> {
+        self.native_size
+    }
+
+    /// [`Dataset::batch`] with the state and the valid action steps normalised by
+    /// [`Dataset::normalization`] (padded steps stay 0): what the model trains on.
+    pub fn batch_normalized(
+        &self,
+        samples: &[SampleRef],
+        size: usize,
+        augment: Option<(&AugmentConfig, u64)>,
+        salt: u64,
+    ) -> Result<BatchData, DatasetError> {
+        let mut b = self.batch(samples, size, augment, salt)?;
+        self.norm.state.normalize(&mut b.state);
+        let da = b.action_dim;
+        for (row, m) in b.actions.chunks_mut(da).zip(&b.action_mask) {
+            if *m > 0.0 {
+                self.norm.action.normalize(row);
+            }
+        }
+        Ok(b)
     }
 
     pub fn train_samples(&self) -> &[SampleRef] {
@@ -325,7 +375,8 @@ impl Dataset {
                     );
                 }
                 let state = d.labels.state[t * sd..(t + 1) * sd].to_vec();
-                let (actions, mask) = action_chunk(&d.actions, d.action_dim, t, hz);
+                let (actions, mask) =
+                    action_chunk(&d.actions, d.action_dim, t + d.action_offset, hz);
                 Ok(SampleArrays {
                     images,
                     state,
@@ -347,6 +398,41 @@ impl Dataset {
         }
         Ok(b)
     }
+}
+
+/// Statistics over the frames of the training split.
+fn normalization_of(sources: &[Source], train: &[SampleRef], expect: &Expect) -> Normalization {
+    let (da, sd) = (expect.action_dim, expect.state_dim);
+    let mut states: Vec<f64> = Vec::with_capacity(train.len() * sd);
+    let mut actions: Vec<&[f64]> = Vec::with_capacity(train.len());
+    for s in train {
+        let d = &sources[s.source as usize].demos[s.demo as usize];
+        let t = s.t as usize;
+        let ta = t + d.action_offset;
+        actions.push(&d.actions[ta * da..(ta + 1) * da]);
+        states.extend(
+            d.labels.state[t * sd..(t + 1) * sd]
+                .iter()
+                .map(|x| f64::from(*x)),
+        );
+    }
+    Normalization::from_data(actions.into_iter(), da, states.chunks(sd.max(1)), sd)
+}
+
+/// The common square image side of every file's first demo and view, if there is one.
+fn native_image_size(sources: &[Source], views: &[String]) -> Result<Option<usize>, DatasetError> {
+    let mut size = None;
+    for src in sources {
+        let Some(d) = src.demos.first() else { continue };
+        for v in views {
+            let (h, w) = src.file.image_size(&d.name, v)?;
+            if h != w || size.is_some_and(|s| s != h) {
+                return Ok(None);
+            }
+            size = Some(h);
+        }
+    }
+    Ok(size)
 }
 
 #[cfg(test)]

@@ -686,6 +686,60 @@ impl LiberoFile {
         Ok((v, shape[1]))
     }
 
+    /// When `demo`'s observations were recorded relative to its actions (see [`ObsAlignment`]):
+    /// the `data@obs_alignment` attribute when the file has one (`fram-eval replay --out` and
+    /// `collect` write it), else detected by comparing `obs/joint_states[t]` with the arm joints
+    /// of `states[t]` (qpos 0..7, after the time entry) and of `states[t + 1]`.
+    pub fn obs_alignment(&self, demo: &str) -> Result<ObsAlignment, DataError> {
+        match self.data_str_attr(OBS_ALIGNMENT_ATTR) {
+            Ok(v) => {
+                return ObsAlignment::parse(&v).ok_or_else(|| {
+                    self.ctx.invalid(
+                        &format!("data@{OBS_ALIGNMENT_ATTR}"),
+                        format!("{v:?} is neither \"before_action\" nor \"after_action\""),
+                    )
+                })
+            }
+            Err(DataError::Missing { .. }) => {}
+            Err(e) => return Err(e),
+        }
+        let (states, sc) = self.read_states(demo)?;
+        let (joints, jc) = self.read_matrix(demo, "obs/joint_states")?;
+        let t = joints.len() / jc;
+        let n = jc.min(sc.saturating_sub(1)).min(7);
+        let path = format!("data/{demo}/obs/joint_states");
+        if t < 2 || n == 0 || states.len() / sc != t {
+            return Err(self.ctx.invalid(
+                &path,
+                format!("cannot tell when observations were recorded ({t} frames); set data@{OBS_ALIGNMENT_ATTR}"),
+            ));
+        }
+        let dist = |shift: usize| {
+            let mut d = 0f64;
+            for r in 0..t - 1 {
+                for c in 0..n {
+                    d += (joints[r * jc + c] - states[(r + shift) * sc + 1 + c]).abs();
+                }
+            }
+            d / ((t - 1) * n) as f64
+        };
+        let (same, next) = (dist(0), dist(1));
+        const MATCH: f64 = 1e-3;
+        if same < MATCH && same < next {
+            Ok(ObsAlignment::BeforeAction)
+        } else if next < MATCH && next < same {
+            Ok(ObsAlignment::AfterAction)
+        } else {
+            Err(self.ctx.invalid(
+                &path,
+                format!(
+                    "matches neither states[t] (mean |Δq| {same:.2e}) nor states[t+1] ({next:.2e}); \
+                     set data@{OBS_ALIGNMENT_ATTR} to \"before_action\" or \"after_action\""
+                ),
+            ))
+        }
+    }
+
     /// A string attribute of the `data` group (e.g. `env_args`, `bddl_file_content`).
     pub fn data_str_attr(&self, name: &str) -> Result<String, DataError> {
         read_str_attr(&self.data, &self.ctx, "data", name)
@@ -829,6 +883,39 @@ impl LiberoFile {
     }
 }
 
+/// Attribute of the `data` group saying when observations were recorded (see [`ObsAlignment`]).
+pub const OBS_ALIGNMENT_ATTR: &str = "obs_alignment";
+
+/// When a LIBERO file's observation `obs[t]` was recorded relative to `actions[t]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObsAlignment {
+    /// `obs[t]` shows `states[t]`, the scene `actions[t]` was chosen in (`fram-eval replay`,
+    /// `collect`, the bundled fixture): frame t trains on the chunk `actions[t..t+H]`.
+    BeforeAction,
+    /// `obs[t]` was returned by `env.step(actions[t])` (the official LIBERO files, made by
+    /// upstream `create_dataset.py`): the action chosen at `obs[t]` is `actions[t + 1]`, so frame
+    /// t trains on `actions[t+1..t+1+H]` and the last frame, which has no next action, is
+    /// dropped.
+    AfterAction,
+}
+
+impl ObsAlignment {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::BeforeAction => "before_action",
+            Self::AfterAction => "after_action",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "before_action" => Some(Self::BeforeAction),
+            "after_action" => Some(Self::AfterAction),
+            _ => None,
+        }
+    }
+}
+
 /// An OpenGL-convention RGB frame (`macros_image_convention = "opengl"`: row 0 at the bottom, as
 /// robosuite renders) made upright (`raw[::-1]`). Training and evaluation both use this.
 pub fn flip_rows(raw: &[u8], width: usize) -> Vec<u8> {
@@ -943,6 +1030,57 @@ mod tests {
         let p = dir.join("fixture.hdf5");
         std::fs::copy(fixture_path(), &p).unwrap();
         p
+    }
+
+    #[test]
+    fn observation_alignment_is_detected_or_read_from_the_attribute() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = fixture_copy(dir.path());
+        // The fixture: obs[t] shows states[t].
+        let f = LiberoFile::open(&p).unwrap();
+        assert_eq!(
+            f.obs_alignment("demo_0").unwrap(),
+            ObsAlignment::BeforeAction
+        );
+        let (states, sc) = f.read_states("demo_0").unwrap();
+        drop(f);
+        // Rewrite obs/joint_states as the official files have them: from states[t + 1].
+        {
+            let h = hdf5::File::open_rw(&p).unwrap();
+            let ds = h.dataset("data/demo_0/obs/joint_states").unwrap();
+            let shape = ds.shape();
+            let (t, jc) = (shape[0], shape[1]);
+            let mut j = vec![0f64; t * jc];
+            for r in 0..t {
+                let src = (r + 1).min(t - 1);
+                for c in 0..jc.min(7) {
+                    j[r * jc + c] = states[src * sc + 1 + c];
+                }
+            }
+            ds.write_raw(&j).unwrap();
+        }
+        let f = LiberoFile::open(&p).unwrap();
+        assert_eq!(
+            f.obs_alignment("demo_0").unwrap(),
+            ObsAlignment::AfterAction
+        );
+        drop(f);
+        // The attribute wins over detection; a bad value is refused by name.
+        {
+            let h = hdf5::File::open_rw(&p).unwrap();
+            let g = h.group("data").unwrap();
+            let v = VarLenUnicode::from_str("before_action").unwrap();
+            g.new_attr::<VarLenUnicode>()
+                .create(OBS_ALIGNMENT_ATTR)
+                .unwrap()
+                .write_scalar(&v)
+                .unwrap();
+        }
+        let f = LiberoFile::open(&p).unwrap();
+        assert_eq!(
+            f.obs_alignment("demo_0").unwrap(),
+            ObsAlignment::BeforeAction
+        );
     }
 
     #[test]

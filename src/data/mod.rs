@@ -8,6 +8,7 @@ pub mod libero;
 pub mod libero_writer;
 pub mod mcap_reader;
 pub mod mcap_writer;
+pub mod normalize;
 pub mod recording_layout;
 pub mod robot_demos;
 pub mod ros_image;

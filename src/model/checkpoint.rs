@@ -47,6 +47,23 @@ pub struct CheckpointMeta {
     /// Free-form: step, which weights (EMA or raw), data, …
     #[serde(default)]
     pub info: serde_json::Map<String, serde_json::Value>,
+    /// The action and state statistics the model was trained with: inference refuses a
+    /// checkpoint without them (see [`crate::data::normalize`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normalization: Option<crate::data::normalize::Normalization>,
+    /// How the training images were made, so an evaluator can make its inputs the same way.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images: Option<ImageProvenance>,
+}
+
+/// The pixels a model was trained on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageProvenance {
+    /// Side of the stored (rendered) training images; `None` when the files mixed sizes.
+    pub native_size: Option<usize>,
+    /// Side the images were resized to for the model (bilinear, `data::batch::image_to_chw`).
+    pub model_size: usize,
 }
 
 /// Serializable form of [`WeightSource`].

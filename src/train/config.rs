@@ -31,6 +31,16 @@ pub enum Precision {
     F32,
 }
 
+/// The validation loss that picks the `best` checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BestMetric {
+    /// L_FM + L_BC: how well the actions are predicted (the default).
+    Action,
+    /// The total loss of Eq. 5, which the λ-weighted trajectory terms dominate.
+    Total,
+}
+
 fn d<T: Default>() -> T {
     T::default()
 }
@@ -71,6 +81,8 @@ pub struct TrainConfig {
     pub val_every: usize,
     /// Validation batches per validation.
     pub val_batches: usize,
+    /// Which validation loss picks `best`: `action` (L_FM + L_BC) or `total`.
+    pub best_metric: BestMetric,
     /// Keep a periodic checkpoint every N steps (besides `last` and `best`; 0 = none).
     pub checkpoint_every: usize,
     /// Update `last` every N steps.
@@ -100,6 +112,7 @@ impl Default for TrainConfig {
             metrics_every: 50,
             val_every: 2000,
             val_batches: 8,
+            best_metric: BestMetric::Action,
             checkpoint_every: 10_000,
             last_every: 500,
             prefetch_batches: 2,

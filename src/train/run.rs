@@ -241,6 +241,8 @@ struct Ckpt<'a> {
     varmap: &'a VarMap,
     opt: &'a Adam,
     ema: &'a mut Ema,
+    norm: &'a crate::data::normalize::Normalization,
+    native_size: Option<usize>,
 }
 
 /// Write checkpoint `step` and point `last` (and `best` when asked) at it.
@@ -283,6 +285,11 @@ fn save_checkpoint(
             ("step".to_string(), serde_json::json!(state.step)),
             ("weights".to_string(), serde_json::json!("ema")),
         ]),
+        normalization: Some(c.norm.clone()),
+        images: Some(checkpoint::ImageProvenance {
+            native_size: c.native_size,
+            model_size: c.cfg.model.image_size,
+        }),
     };
     let saved = checkpoint::save(c.varmap, &meta, &tmp.join("model"));
     c.ema.swap(&vars)?;
@@ -482,6 +489,8 @@ pub fn run(
     let augment =
         (tc.augment != crate::data::augment::AugmentConfig::none()).then_some(&tc.augment);
 
+    let norm = ds.normalization().clone();
+    let native_size = ds.native_image_size();
     // Loader thread: prepares batches ahead of the model, in step order.
     let ds = Arc::new(ds);
     let (tx, rx) = std::sync::mpsc::sync_channel::<
@@ -494,7 +503,7 @@ pub fn run(
             for s in step..total {
                 let (samples, epoch) = step_samples(&ds, seed, s, batch);
                 let r = ds
-                    .batch(
+                    .batch_normalized(
                         &samples,
                         size,
                         aug.as_ref().map(|a| (a, seed ^ s.wrapping_mul(31))),
@@ -530,6 +539,8 @@ pub fn run(
                     varmap: &varmap,
                     opt,
                     ema,
+                    norm: &norm,
+                    native_size,
                 },
                 &TrainState {
                     format: TRAIN_FORMAT.into(),
@@ -700,10 +711,10 @@ fn validate(
         .take(tc.val_batches * tc.batch_size)
         .copied()
         .collect();
-    let (mut sums, mut n) = ([0f64; 4], 0usize);
+    let (mut sums, mut n) = ([0f64; 5], 0usize);
     let (mut px, mut px_n) = (0f64, 0f64);
     for (bi, chunk) in picked.chunks(tc.batch_size).enumerate() {
-        let b = ds.batch(chunk, cfg.model.image_size, None, 0)?;
+        let b = ds.batch_normalized(chunk, cfg.model.image_size, None, 0)?;
         let instr: Vec<&str> = chunk.iter().map(|x| ds.instruction(*x)).collect();
         let x = to_tensors(&b, &instr, text, dev)?;
         let (a0, tau) = noise(
@@ -722,7 +733,7 @@ fn validate(
             w,
             false,
         )?;
-        for (s, t) in sums.iter_mut().zip([&l.total, &l.fm, &l.kp, &l.ori]) {
+        for (s, t) in sums.iter_mut().zip([&l.total, &l.fm, &l.bc, &l.kp, &l.ori]) {
             *s += scalar(t)? * chunk.len() as f64;
         }
         n += chunk.len();
@@ -737,11 +748,17 @@ fn validate(
     }
     let n = n.max(1) as f64;
     let mut line = serde_json::Map::new();
-    for (k, s) in ["total", "fm", "kp", "ori"].iter().zip(sums) {
+    for (k, s) in ["total", "fm", "bc", "kp", "ori"].iter().zip(sums) {
         line.insert((*k).into(), serde_json::json!(s / n));
     }
+    let action = (sums[1] + sums[2]) / n;
+    line.insert("action".into(), serde_json::json!(action));
     if px_n > 0.0 {
         line.insert("traj_px".into(), serde_json::json!(px / px_n));
     }
-    Ok((sums[0] / n, line))
+    let picked = match tc.best_metric {
+        crate::train::config::BestMetric::Action => action,
+        crate::train::config::BestMetric::Total => sums[0] / n,
+    };
+    Ok((picked, line))
 }
