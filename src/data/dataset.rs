@@ -260,7 +260,7 @@ impl Dataset {
             });
         }
         let norm = normalization_of(&sources, &train, expect);
-        let native_size = native_image_size(&sources, &expect.views.to_vec())?;
+        let native_size = native_image_size(&sources, expect.views)?;
         Ok(Self {
             sources,
             train,

@@ -3,6 +3,7 @@
 //! accounting and checkpoints.
 pub mod checkpoint;
 pub mod config;
+pub mod conv;
 pub mod fram;
 pub mod hub;
 pub mod init;

@@ -267,7 +267,7 @@ struct Conv2d {
 impl Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let w = super::layers::cast_like(&self.weight, x)?;
-        candle_nn::Module::forward(&candle_nn::Conv2d::new(w, None, self.cfg), x)
+        super::conv::conv2d_with_config(x, &w, &self.cfg)
     }
 }
 
