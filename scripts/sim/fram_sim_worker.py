@@ -65,8 +65,8 @@ MAX_META = 1 << 20
 MAX_PAYLOAD = 512 << 20
 DTYPES = {"u8": np.dtype("<u1"), "f32": np.dtype("<f4"), "f64": np.dtype("<f8")}
 
-K_HELLO, K_OPEN, K_RESET, K_STEP, K_CLOSE, K_SLEEP, K_LIST, K_CHECK = 1, 2, 3, 4, 5, 6, 7, 8
-R_HELLO, R_OPEN, R_OBS, R_CLOSE, R_SLEEP, R_LIST, R_CHECK, R_ERROR = 101, 102, 103, 105, 106, 107, 108, 199
+K_HELLO, K_OPEN, K_RESET, K_STEP, K_CLOSE, K_SLEEP, K_LIST, K_CHECK, K_EXPERT = 1, 2, 3, 4, 5, 6, 7, 8, 9
+R_HELLO, R_OPEN, R_OBS, R_CLOSE, R_SLEEP, R_LIST, R_CHECK, R_EXPERT, R_ERROR = 101, 102, 103, 105, 106, 107, 108, 109, 199
 LIST_META_BUDGET = 900 << 10  # a LIST/CHECK reply page stays below this many bytes of meta
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
@@ -84,6 +84,14 @@ class ProtocolError(Exception):
 
 class RequestError(Exception):
     """A bad request (framing intact): reply 199 and keep serving."""
+
+
+class CodedRequestError(RequestError):
+    """A request error with a machine-readable `code` in the 199 reply (e.g. "unsupported")."""
+
+    def __init__(self, message, code):
+        super().__init__(message)
+        self.code = code
 
 
 class AssetsUnavailable(Exception):
@@ -1113,6 +1121,98 @@ class Worker:
         time.sleep(float(meta.get("seconds", 0)))
         return R_SLEEP, {}, ()
 
+    # ----- scripted expert (fram-eval collect)
+    def dataset_attrs(self):
+        """The `data` attributes of a LIBERO demo file recorded in the open env (as LIBERO's
+        collection scripts write them; cameras at the env's image size)."""
+        from libero.libero.envs.bddl_utils import get_problem_info
+
+        inner = self.inner
+        bddl = self.info["bddl_file"]
+        problem = get_problem_info(bddl)
+        import robosuite
+
+        ctrl = robosuite.load_controller_config(default_controller="OSC_POSE")  # ControlEnv's
+        env_name = type(inner).__name__
+        env_kwargs = {
+            "robots": ["Panda"], "controller_configs": ctrl, "bddl_file_name": bddl,
+            "has_renderer": False, "has_offscreen_renderer": True, "ignore_done": bool(inner.ignore_done),
+            "use_camera_obs": True, "camera_depths": False, "camera_names": ["robot0_eye_in_hand", "agentview"],
+            "reward_shaping": True, "control_freq": int(inner.control_freq), "camera_heights": self.image_size,
+            "camera_widths": self.image_size, "camera_segmentations": None,
+        }
+        env_args = {"type": 1, "env_name": env_name, "problem_name": problem["problem_name"], "bddl_file": bddl,
+                    "env_kwargs": env_kwargs}
+        return {
+            "env_name": env_name,
+            "problem_info": json.dumps(problem),
+            "macros_image_convention": str(self.macros.IMAGE_CONVENTION),
+            "bddl_file_name": bddl,
+            "bddl_file_content": Path(bddl).read_text(),
+            "env_args": json.dumps(env_args),
+        }
+
+    def expert(self, meta, arrays):
+        """EXPERT: seeded reset (random fixture and object placement, never an official init
+        state), settle, then the scripted expert without rendering. See PROTOCOL.md."""
+        import expert as ex
+
+        if self.env is None or "task_id" not in self.info:
+            raise RequestError("EXPERT needs an environment opened for a benchmark task (OPEN suite/task_id)")
+        if self.plus:
+            raise RequestError("EXPERT is not available in the plus flavour")
+        seed = int(meta.get("seed", 0)) & 0xFFFFFFFF
+        max_steps = int(meta.get("max_steps", 400))
+        if not 1 <= max_steps <= 5000:
+            raise RequestError(f"max_steps {max_steps} out of range [1, 5000]")
+        try:
+            ex.goal_of(self.inner)
+        except ex.UnsupportedTask as e:
+            raise CodedRequestError(f"task {self.info['task_name']} ({self.info['suite']} {self.info['task_id']}): {e}",
+                                    "unsupported") from None
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([seed, 0x5EED])
+        settle = int(rng.integers(10, 21))
+        self.ready = False
+        self.rc.mode = "defer"  # nothing is rendered during the expert run
+        try:
+            self.env.seed(seed)
+            self.env.reset()
+            noop = np.array([0, 0, 0, 0, 0, 0, -1.0])
+            for _ in range(settle):  # objects are placed above their supports: let them land
+                self.env.step(noop)
+            state0 = self.env.sim.get_state().flatten().astype(np.float64)
+            # As RESET {sim_state: state0, seed} starts a replay (that also rebuilds the model of
+            # the same seed first: the same scene, a fresh solver warm start).
+            self.env.sim.data.qacc_warmstart[:] = 0
+            obs = self.env.set_init_state(state0)
+            xml = self.env.sim.model.get_xml()
+            inner = self.inner
+            expert = ex.Expert(inner, rng)
+
+            def step_fn(a):
+                o, _r, done, _i = self.env.step(a)
+                return o, bool(done) or bool(inner.done)
+
+            actions, success, phase = expert.run(step_fn, obs, max_steps)
+            success = bool(self.env.check_success())
+        finally:
+            self.rc.mode = "real"
+            self.rc.pending.clear()
+        self.ready = True
+        acts = np.asarray(actions, dtype=np.float64).reshape(-1, 7)
+        meta_out = {"seed": seed, "success": success, "steps": int(acts.shape[0]), "phase": phase,
+                    "goal": expert.goal_text, "object": expert.obj, "destination": expert.dest,
+                    "settle_steps": settle, "expert_s": time.perf_counter() - t0,
+                    "trace": [{"phase": p, "step": n, "eef": e, "object": o, "target": t}
+                              for p, n, e, o, t in getattr(expert, "trace", [])],
+                    "params": {"speed": expert.speed, "gain": expert.gain, "above": expert.above,
+                               "rim_grasp": bool(getattr(expert, "rim", False))}}
+        if meta.get("with_attrs"):
+            meta_out["dataset_attrs"] = self.dataset_attrs()
+        xml_bytes = np.frombuffer(xml.encode(), dtype=np.uint8)
+        return R_EXPERT, meta_out, [("actions", acts), ("init_state", state0), ("model_xml", xml_bytes)]
+
 
 def serve():
     try:
@@ -1129,7 +1229,7 @@ def serve():
         os._exit(3)
     handlers = {K_HELLO: worker.hello, K_OPEN: worker.open, K_RESET: worker.reset,
                 K_STEP: worker.step, K_SLEEP: worker.sleep, K_LIST: worker.list_tasks,
-                K_CHECK: worker.check_tasks}
+                K_CHECK: worker.check_tasks, K_EXPERT: worker.expert}
     while True:
         try:
             frame = read_frame()
@@ -1169,8 +1269,11 @@ def serve():
             tb = traceback.format_exc() if not isinstance(e, RequestError) else ""
             if tb:
                 log(tb)
+            reply = {"message": f"{type(e).__name__}: {e}" if tb else str(e), "traceback": tb}
+            if getattr(e, "code", None):
+                reply["code"] = e.code
             try:
-                write_frame(R_ERROR, {"message": f"{type(e).__name__}: {e}" if tb else str(e), "traceback": tb})
+                write_frame(R_ERROR, reply)
             except (BrokenPipeError, ConnectionResetError):
                 os._exit(0)
 

@@ -1,5 +1,5 @@
 //! `fram-eval`: run a checkpoint in the real LIBERO simulator (and LIBERO-Plus), replay demos,
-//! merge sharded results.
+//! collect scripted-expert demos, merge sharded results.
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use fram::policy::Policy;
+use fram::sim::collect::{self, CollectOptions, CollectProgress};
 use fram::sim::eval::{self, EvalSettings, Fault, LanguageSource, Progress, SUITES};
 use fram::sim::plus::{self, Classification, PLUS_IMAGE_SIZE, PLUS_SUITES};
 use fram::sim::replay::{self, ReplayOptions};
@@ -151,6 +152,41 @@ enum Cmd {
         #[command(flatten)]
         sim: SimArgs,
     },
+    /// Collect demonstrations of the scripted pick-and-place expert (seeded random resets, never
+    /// the benchmark's init states) into OUT/<task>_demo.hdf5 in the LIBERO schema, images rendered
+    /// at --render px, frame t = the observation before actions[t]. Re-running skips tasks whose
+    /// file already has --episodes demos.
+    Collect {
+        /// libero_spatial, libero_object, ... (tasks whose goal is one On/In predicate).
+        #[arg(long, value_enum, value_name = "SUITE")]
+        suite: SuiteArg,
+        /// Only these task ids (comma-separated; default all of the suite).
+        #[arg(long, value_delimiter = ',')]
+        tasks: Option<Vec<usize>>,
+        /// Successful demos per task.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Image size of both cameras.
+        #[arg(long, default_value_t = 128)]
+        render: usize,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the first attempt (attempt a resets with seed + a).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Attempts per task (default 3 × --episodes).
+        #[arg(long)]
+        max_attempts: Option<usize>,
+        /// Step limit of one expert episode.
+        #[arg(long, default_value_t = 400)]
+        max_steps: usize,
+        /// Simulator processes.
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        #[command(flatten)]
+        sim: SimArgs,
+    },
     /// Build one summary from several output directories (e.g. the shards of a cluster job).
     Merge {
         /// Output directories of fram-eval runs.
@@ -185,6 +221,33 @@ fn main() -> ExitCode {
             json,
             &sim,
         ),
+        Some(Cmd::Collect {
+            suite,
+            tasks,
+            episodes,
+            render,
+            out,
+            seed,
+            max_attempts,
+            max_steps,
+            workers,
+            sim,
+        }) => suite_name(suite).and_then(|suite| {
+            collect_cmd(
+                CollectOptions {
+                    suite,
+                    tasks,
+                    episodes,
+                    render,
+                    out,
+                    seed,
+                    max_attempts,
+                    max_steps,
+                    workers,
+                },
+                &sim,
+            )
+        }),
         Some(Cmd::Merge { dirs, out }) => merge(&dirs, &out),
         None => evaluate(cli.eval),
     };
@@ -359,6 +422,31 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
     if !pending.is_empty() {
         let policy = Policy::from_checkpoint(&ckpt, &candle_core::Device::Cpu)
             .with_context(|| format!("loading checkpoint {}", ckpt.display()))?;
+        let model_size = policy.config().image_size;
+        // Render as the training data was made: at its stored size, resized to the model's.
+        let render_size = if plus {
+            // LIBERO-Plus's sensor-noise code needs 256 px (fog) / ≥ 224 (glass blur): render at
+            // its evaluation size; the policy resizes to the model's.
+            Some(PLUS_IMAGE_SIZE)
+        } else {
+            match policy.training_image_size() {
+                Some(n) => {
+                    if n != model_size {
+                        eprintln!(
+                            "rendering at {n} px, the size of the training images (the model resizes to {model_size})"
+                        );
+                    }
+                    Some(n)
+                }
+                None => {
+                    eprintln!(
+                        "warning: {} does not record the size of its training images; rendering at the model's {model_size} px, which differs from training if its data was stored at another size",
+                        ckpt.display()
+                    );
+                    None
+                }
+            }
+        };
         let stop = Arc::new(AtomicBool::new(false));
         for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
             signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;
@@ -393,9 +481,7 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
             } else {
                 LanguageSource::TaskName
             },
-            // LIBERO-Plus's sensor-noise code needs 256 px (fog) / ≥ 224 (glass blur): render at
-            // its evaluation size; the policy resizes to the model's.
-            render_size: plus.then_some(PLUS_IMAGE_SIZE),
+            render_size,
             robot_init_qpos: plus,
         };
         let log = Mutex::new(log);
@@ -521,5 +607,151 @@ fn replay_cmd(demos: &Path, opts: ReplayOptions, json: bool, sim: &SimArgs) -> R
         ExitCode::SUCCESS
     } else {
         ExitCode::from(2)
+    })
+}
+
+/// The single LIBERO suite of a `--suite` value (not `all` or `plus`).
+fn suite_name(s: SuiteArg) -> Result<String> {
+    Ok(match s {
+        SuiteArg::LiberoSpatial => "libero_spatial",
+        SuiteArg::LiberoObject => "libero_object",
+        SuiteArg::LiberoGoal => "libero_goal",
+        SuiteArg::Libero10 => "libero_10",
+        SuiteArg::Libero90 => "libero_90",
+        SuiteArg::All | SuiteArg::Plus => {
+            bail!("collect needs one LIBERO suite (libero_spatial, libero_object, libero_goal, libero_10, libero_90)")
+        }
+    }
+    .to_owned())
+}
+
+struct CollectBar {
+    bar: ProgressBar,
+    /// (expert successes, attempts) of the current task.
+    counts: Mutex<(usize, usize)>,
+}
+
+impl CollectProgress for CollectBar {
+    fn task_started(&self, task_id: usize, name: &str, target: usize, max_attempts: usize) {
+        if let Ok(mut c) = self.counts.lock() {
+            *c = (0, 0);
+        }
+        self.bar.reset();
+        self.bar.set_length(target as u64);
+        self.bar.set_prefix(format!("task {task_id}"));
+        self.bar.suspend(|| {
+            eprintln!("task {task_id} {name}: collecting {target} demos (at most {max_attempts} attempts)")
+        });
+    }
+
+    fn attempt(&self, a: &collect::Attempt, kept: usize) {
+        let (ok, n) = {
+            let mut c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+            c.1 += 1;
+            if a.expert_success {
+                c.0 += 1;
+            }
+            *c
+        };
+        self.bar.set_position(kept as u64);
+        let outcome = match (a.expert_success, a.replay_success) {
+            (false, _) => format!("failed ({})", a.phase),
+            (true, Some(false)) => "expert ok, replay failed".to_owned(),
+            _ => format!("kept, {} steps", a.steps),
+        };
+        self.bar.set_message(format!(
+            "expert {ok}/{n} — last: seed {} {outcome} (expert {:.1} s, render {:.1} s)",
+            a.seed, a.expert_s, a.replay_s
+        ));
+    }
+
+    fn task_done(&self, r: &collect::TaskReport) {
+        let line = if r.skipped {
+            format!(
+                "task {} {}: {} has {} demos already — skipped",
+                r.task_id,
+                r.task_name,
+                r.file.display(),
+                r.demos
+            )
+        } else {
+            format!(
+                "task {} {}: {} demos in {} attempts (expert success {}/{}, {} replay failures), {:.0} s → {}",
+                r.task_id,
+                r.task_name,
+                r.demos,
+                r.attempts,
+                r.expert_successes,
+                r.attempts,
+                r.replay_failures,
+                r.seconds,
+                r.file.display()
+            )
+        };
+        self.bar.suspend(|| eprintln!("{line}"));
+    }
+
+    fn warn(&self, message: &str) {
+        self.bar.suspend(|| eprintln!("warning: {message}"));
+    }
+}
+
+fn collect_cmd(opts: CollectOptions, sim: &SimArgs) -> Result<ExitCode> {
+    let setup = worker_setup(sim, Flavour::Libero, Some(opts.out.join("workers")))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;
+    }
+    let bar = ProgressBar::new(opts.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} {prefix} [{bar:30}] {pos}/{len} demos, ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let progress = CollectBar {
+        bar,
+        counts: Mutex::new((0, 0)),
+    };
+    let reports = collect::collect(&opts, &setup, &progress, &stop).with_context(|| {
+        format!(
+            "collecting {} demos into {}",
+            opts.suite,
+            opts.out.display()
+        )
+    })?;
+    progress.bar.finish_and_clear();
+    println!(
+        "{:<5} {:>6} {:>9} {:>14} {:>9} {:>10}  file",
+        "task", "demos", "attempts", "expert success", "s/attempt", "s/demo"
+    );
+    let mut short = false;
+    for r in &reports {
+        short |= r.demos < opts.episodes;
+        let per = |x: f64, n: usize| if n == 0 { 0.0 } else { x / n as f64 };
+        println!(
+            "{:<5} {:>6} {:>9} {:>14} {:>9.1} {:>10.1}  {}{}",
+            r.task_id,
+            r.demos,
+            r.attempts,
+            if r.skipped {
+                "-".to_owned()
+            } else {
+                format!("{}/{}", r.expert_successes, r.attempts)
+            },
+            per(r.expert_s, r.attempts),
+            per(r.seconds, r.demos),
+            r.file.display(),
+            if r.skipped {
+                " (existing, skipped)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(if short {
+        ExitCode::from(2)
+    } else {
+        ExitCode::SUCCESS
     })
 }

@@ -1,6 +1,7 @@
 //! `fram-eval`'s simulator side: the bridge protocol to the Python LIBERO workers, the worker
 //! processes, the evaluation scheduler with cross-worker policy batching, results, videos and
 //! demo replay.
+pub mod collect;
 pub mod eval;
 pub mod plus;
 pub mod protocol;

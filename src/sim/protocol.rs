@@ -32,12 +32,15 @@ pub enum Kind {
     Close = 5,
     Sleep = 6,
     List = 7,
+    /// A scripted-expert episode (`fram-eval collect`).
+    Expert = 9,
     HelloReply = 101,
     Opened = 102,
     Obs = 103,
     Bye = 105,
     Slept = 106,
     Listed = 107,
+    ExpertDone = 109,
     Error = 199,
 }
 
@@ -52,12 +55,14 @@ impl Kind {
             5 => Close,
             6 => Sleep,
             7 => List,
+            9 => Expert,
             101 => HelloReply,
             102 => Opened,
             103 => Obs,
             105 => Bye,
             106 => Slept,
             107 => Listed,
+            109 => ExpertDone,
             199 => Error,
             _ => return None,
         })

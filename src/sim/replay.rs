@@ -8,7 +8,7 @@
 //! success check first holds.
 use std::path::{Path, PathBuf};
 
-use super::worker::{Render, SimError, Worker, WorkerSetup, CAMERAS};
+use super::worker::{Obs, Render, SimError, Worker, WorkerSetup, CAMERAS};
 use crate::data::libero::{flip_rows, DataError, LiberoFile};
 use crate::data::libero_writer::{DemoRecord, LiberoWriter, DATA_STR_ATTRS};
 
@@ -159,64 +159,16 @@ pub fn replay(
         };
         if let Some(w) = writer.as_mut() {
             if r.success || !opts.drop_noops {
-                // Frames before each executed action: the reset one, then all but the last step's.
-                let n = obs.steps;
-                let mut robot = vec![reset.robot[0]];
-                robot.extend_from_slice(&obs.robot[..n - 1]);
-                let mut sim = vec![reset
-                    .sim_state
-                    .as_ref()
-                    .and_then(|s| s.first().cloned())
-                    .ok_or_else(|| ReplayError::Invalid("RESET returned no sim_state".into()))?];
-                sim.extend(
-                    obs.sim_state
-                        .as_ref()
-                        .ok_or_else(|| ReplayError::Invalid("STEP returned no sim_state".into()))?
-                        [..n - 1]
-                        .iter()
-                        .cloned(),
-                );
-                let raw = |cam: usize| -> Result<Vec<u8>, ReplayError> {
-                    let first = reset
-                        .images
-                        .get(cam)
-                        .and_then(|v| v.first())
-                        .ok_or_else(|| {
-                            ReplayError::Invalid(format!(
-                                "RESET returned no {} image",
-                                CAMERAS[cam]
-                            ))
-                        })?;
-                    let rest = obs.images.get(cam).ok_or_else(|| {
-                        ReplayError::Invalid(format!("STEP returned no {} images", CAMERAS[cam]))
-                    })?;
-                    let mut out = Vec::with_capacity(n * size * size * 3);
-                    for img in std::iter::once(first).chain(rest[..n - 1].iter()) {
-                        // Back to the file's convention (the worker's images were made upright).
-                        if flip {
-                            out.extend(flip_rows(img.as_raw(), size));
-                        } else {
-                            out.extend_from_slice(img.as_raw());
-                        }
-                    }
-                    Ok(out)
-                };
-                let record = DemoRecord {
-                    name: format!("demo_{}", report.written_demos),
-                    model_file: src.demo_str_attr(demo, "model_file")?,
-                    init_state: states[..sdim].to_vec(),
-                    actions: actions[..n].to_vec(),
-                    state_dim: sim.first().map_or(0, Vec::len),
-                    states: sim.concat(),
-                    gripper_states: robot.iter().map(|f| f.gripper_qpos).collect(),
-                    joint_states: robot.iter().map(|f| f.joint_pos).collect(),
-                    ee_pos: robot.iter().map(|f| f.eef_pos).collect(),
-                    ee_ori: robot.iter().map(|f| f.ee_axis_angle()).collect(),
-                    ee_quat: robot.iter().map(|f| f.eef_quat).collect(),
-                    agentview: raw(0)?,
-                    eye_in_hand: raw(1)?,
-                    image_size: size,
-                };
+                let record = replayed_record(
+                    format!("demo_{}", report.written_demos),
+                    src.demo_str_attr(demo, "model_file")?,
+                    states[..sdim].to_vec(),
+                    &actions,
+                    &reset,
+                    &obs,
+                    size,
+                    flip,
+                )?;
                 w.write_demo(&record)?;
                 report.written_demos += 1;
             }
@@ -237,6 +189,100 @@ pub fn replay(
         report.written = Some(w.finish()?);
     }
     Ok(report)
+}
+
+/// One replayed demo in LIBERO's layout: frame t is the observation before `actions[t]` — the
+/// RESET frame, then every executed step's but the last (`reset` and `obs` were requested with
+/// images and sim states, `obs` with render every). `actions` is cut to the executed steps;
+/// images go back to the file's convention (`flip`: stored bottom row first, as OpenGL).
+#[allow(clippy::too_many_arguments)]
+pub fn replayed_record(
+    name: String,
+    model_file: String,
+    init_state: Vec<f64>,
+    actions: &[[f64; 7]],
+    reset: &Obs,
+    obs: &Obs,
+    size: usize,
+    flip: bool,
+) -> Result<DemoRecord, ReplayError> {
+    let n = obs.steps;
+    if n == 0 || n > actions.len() || obs.robot.len() < n || reset.robot.is_empty() {
+        return Err(ReplayError::Invalid(format!(
+            "replay returned {} steps ({} frames) for {} actions",
+            n,
+            obs.robot.len(),
+            actions.len()
+        )));
+    }
+    let mut robot = vec![reset.robot[0]];
+    robot.extend_from_slice(&obs.robot[..n - 1]);
+    let mut sim = vec![reset
+        .sim_state
+        .as_ref()
+        .and_then(|s| s.first().cloned())
+        .ok_or_else(|| ReplayError::Invalid("RESET returned no sim_state".into()))?];
+    let stepped = obs
+        .sim_state
+        .as_ref()
+        .ok_or_else(|| ReplayError::Invalid("STEP returned no sim_state".into()))?;
+    if stepped.len() < n {
+        return Err(ReplayError::Invalid(format!(
+            "STEP returned {} sim states for {n} steps",
+            stepped.len()
+        )));
+    }
+    sim.extend(stepped[..n - 1].iter().cloned());
+    let raw = |cam: usize| -> Result<Vec<u8>, ReplayError> {
+        let first = reset
+            .images
+            .get(cam)
+            .and_then(|v| v.first())
+            .ok_or_else(|| {
+                ReplayError::Invalid(format!("RESET returned no {} image", CAMERAS[cam]))
+            })?;
+        let rest = obs
+            .images
+            .get(cam)
+            .filter(|v| v.len() >= n)
+            .ok_or_else(|| {
+                ReplayError::Invalid(format!("STEP returned no {} images", CAMERAS[cam]))
+            })?;
+        let mut out = Vec::with_capacity(n * size * size * 3);
+        for img in std::iter::once(first).chain(rest[..n - 1].iter()) {
+            if img.width() as usize != size || img.height() as usize != size {
+                return Err(ReplayError::Invalid(format!(
+                    "{} image is {}x{}, expected {size}x{size}",
+                    CAMERAS[cam],
+                    img.width(),
+                    img.height()
+                )));
+            }
+            // Back to the file's convention (the worker's images were made upright).
+            if flip {
+                out.extend(flip_rows(img.as_raw(), size));
+            } else {
+                out.extend_from_slice(img.as_raw());
+            }
+        }
+        Ok(out)
+    };
+    Ok(DemoRecord {
+        name,
+        model_file,
+        init_state,
+        actions: actions[..n].to_vec(),
+        state_dim: sim.first().map_or(0, Vec::len),
+        states: sim.concat(),
+        gripper_states: robot.iter().map(|f| f.gripper_qpos).collect(),
+        joint_states: robot.iter().map(|f| f.joint_pos).collect(),
+        ee_pos: robot.iter().map(|f| f.eef_pos).collect(),
+        ee_ori: robot.iter().map(|f| f.ee_axis_angle()).collect(),
+        ee_quat: robot.iter().map(|f| f.eef_quat).collect(),
+        agentview: raw(0)?,
+        eye_in_hand: raw(1)?,
+        image_size: size,
+    })
 }
 
 /// `env_args` JSON with the camera size set to `size` (`env_kwargs.camera_heights/widths`).

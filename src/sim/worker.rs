@@ -673,11 +673,27 @@ impl Worker {
     /// Resets to a recorded MuJoCo state (LIBERO's `states[t]`), returning the simulator state
     /// too when asked.
     pub fn reset_state(&mut self, state: &[f64], with_sim_state: bool) -> Result<Obs, SimError> {
-        let m = Message::new(
-            Kind::Reset,
-            json!({"sim_state": true, "with_sim_state": with_sim_state}),
-        )
-        .with_array(Array::f64("sim_state", &[state.len()], state));
+        self.reset_state_seeded(state, None, with_sim_state)
+    }
+
+    /// [`Worker::reset_state`] after `env.seed(seed)`: the reset's fixture placement (not part of
+    /// the sim state) is the one a seeded reset gave when the state was recorded.
+    pub fn reset_state_seeded(
+        &mut self,
+        state: &[f64],
+        seed: Option<u64>,
+        with_sim_state: bool,
+    ) -> Result<Obs, SimError> {
+        let mut meta = json!({"sim_state": true, "with_sim_state": with_sim_state});
+        if let Some(seed) = seed {
+            // np.random.seed takes 32 bits.
+            meta["seed"] = json!(seed & 0xffff_ffff);
+        }
+        let m = Message::new(Kind::Reset, meta).with_array(Array::f64(
+            "sim_state",
+            &[state.len()],
+            state,
+        ));
         let t = self.setup.open_timeout;
         self.obs(m, "RESET sim state", t)
     }

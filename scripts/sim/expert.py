@@ -1,0 +1,299 @@
+"""Scripted pick-and-place expert for LIBERO tasks whose goal is one `(On OBJ DEST)` or
+`(In OBJ REGION)` predicate (LIBERO-Spatial, LIBERO-Object, and the pick-and-place tasks of the
+other suites), with privileged object poses read from the simulator.
+
+Used by `fram_sim_worker.py`'s EXPERT request (`fram-eval collect`). The controller is LIBERO's
+OSC_POSE with delta actions in [-1, 1] (0.05 m and 0.5 rad per unit at 20 Hz); gripper -1 open,
++1 close. Phases: above the object, descend, close, lift, above the destination, lower, open,
+retreat. Translation is a clipped proportional controller; the orientation is held top-down
+(fingers closing along world y). Objects wider than the open gripper (bowls) are grasped at the
+rim, on the side along y that is further from other objects. Per-episode randomness (seeded)
+perturbs approach offsets, heights, speeds and gains so demos are not identical.
+
+Every action is rounded to float32 before it is executed, so the stored actions replay exactly
+through the protocol's f32 STEP.
+"""
+import numpy as np
+
+TRANS_SCALE = 0.05  # m per unit action (OSC_POSE output_max)
+ROT_SCALE = 0.5  # rad per unit action
+GRIPPER_OPEN_WIDTH = 0.075  # an object narrower than this along y is grasped across its centre
+FINGER_BELOW_SITE = 0.01  # fingertips are about this far below the grip site
+
+
+class UnsupportedTask(Exception):
+    """The task's goal is not a single On/In predicate."""
+
+
+def goal_of(inner):
+    """(predicate, object, destination) from the env's parsed BDDL goal, or UnsupportedTask."""
+    goal = inner.parsed_problem.get("goal_state", [])
+    text = " ".join("(" + " ".join(str(x) for x in g) + ")" for g in goal) or "(none)"
+    if len(goal) != 1 or len(goal[0]) != 3 or str(goal[0][0]).lower() not in ("on", "in"):
+        raise UnsupportedTask(
+            f"goal {text}: the scripted expert only does one (On OBJECT DESTINATION) or (In OBJECT REGION)")
+    pred, obj, dest = (str(x) for x in goal[0])
+    if obj not in inner.objects_dict:
+        raise UnsupportedTask(f"goal {text}: {obj} is not a movable object of the scene")
+    if dest not in inner.objects_dict and dest not in inner.fixtures_dict and dest not in inner.object_sites_dict:
+        raise UnsupportedTask(f"goal {text}: destination {dest} not found in the scene")
+    return pred.lower(), obj, dest, text
+
+
+def _subtree(model, root):
+    sub = {root}
+    for b in range(root + 1, model.nbody):
+        if model.body_parentid[b] in sub:
+            sub.add(b)
+    return sub
+
+
+def body_extent(sim, body_id):
+    """World AABB (lo, hi) of the collision geoms of a body and its children."""
+    m, d = sim.model, sim.data
+    sub = _subtree(m, body_id)
+    pts = []
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] not in sub or (m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0):
+            continue
+        R = d.geom_xmat[g].reshape(3, 3)
+        p = d.geom_xpos[g]
+        t, s = m.geom_type[g], m.geom_size[g]
+        if t == 7:  # mesh
+            mid = m.geom_dataid[g]
+            a, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+            local = m.mesh_vert[a:a + n]
+        elif t == 6:  # box
+            local = np.array([[x, y, z] for x in (-s[0], s[0]) for y in (-s[1], s[1]) for z in (-s[2], s[2])])
+        elif t in (5, 3):  # cylinder, capsule
+            h = s[1] + (s[0] if t == 3 else 0.0)
+            local = np.array([[x, y, z] for x in (-s[0], s[0]) for y in (-s[0], s[0]) for z in (-h, h)])
+        elif t == 2:  # sphere
+            local = np.array([[x, y, z] for x in (-s[0], s[0]) for y in (-s[0], s[0]) for z in (-s[0], s[0])])
+        else:
+            r = m.geom_rbound[g]
+            local = np.array([[-r, -r, -r], [r, r, r]])
+        pts.append(local @ R.T + p)
+    if not pts:
+        p = d.body_xpos[body_id]
+        return p - 0.02, p + 0.02
+    P = np.concatenate(pts)
+    return P.min(0), P.max(0)
+
+
+def _quat_xyzw_to_mat(q):
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _axis_angle(R):
+    """Axis-angle vector of a rotation matrix."""
+    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(c)
+    if angle < 1e-6:
+        return np.zeros(3)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if np.pi - angle < 1e-3:  # near 180°: axis from the diagonal
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
+        k = int(np.argmax(axis))
+        axis[[i for i in range(3) if i != k]] *= np.sign(R[k, [i for i in range(3) if i != k]] + 1e-12)
+        return axis / np.linalg.norm(axis) * angle
+    return v / (2 * np.sin(angle)) * angle
+
+
+# Top-down: 180° about world x (the EE z axis points down, fingers close along world y).
+DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+class Expert:
+    """One episode of the scripted expert. `step_fn(action) -> done` executes an action."""
+
+    def __init__(self, inner, rng):
+        self.inner = inner
+        self.pred, self.obj, self.dest, self.goal_text = goal_of(inner)
+        self.rng = rng
+        # Per-episode variation.
+        self.speed = rng.uniform(0.55, 1.0)  # max |action| of translation
+        self.gain = rng.uniform(0.8, 1.2)  # proportional gain (per 0.05 m of error)
+        self.jitter = rng.uniform(-0.006, 0.006, size=2)  # grasp offset in xy
+        self.above = rng.uniform(0.06, 0.10)  # approach height above the object top
+        self.depth = rng.uniform(-0.004, 0.006)  # extra grasp depth
+        self.close_steps = int(rng.integers(10, 15))
+        self.open_steps = int(rng.integers(8, 12))
+        self.place_jitter = rng.uniform(-0.01, 0.01, size=2)
+        self.lift_margin = rng.uniform(0.04, 0.07)
+
+    # ----- scene
+    @property
+    def sim(self):
+        return self.inner.sim
+
+    def obj_pos(self):
+        return np.array(self.sim.data.body_xpos[self.inner.obj_body_id[self.obj]])
+
+    def obj_extent(self):
+        return body_extent(self.sim, self.inner.obj_body_id[self.obj])
+
+    def dest_geometry(self):
+        """(centre xy, top z) of the destination."""
+        inner, sim = self.inner, self.sim
+        if self.dest in inner.object_sites_dict:
+            sid = sim.model.site_name2id(self.dest)
+            p = np.array(sim.data.site_xpos[sid])
+            size = sim.model.site_size[sid]
+            return p[:2], p[2] + (size[2] if self.pred == "on" else 0.0)
+        bid = inner.obj_body_id[self.dest]
+        lo, hi = body_extent(sim, bid)
+        return np.array(sim.data.body_xpos[bid][:2]), hi[2]
+
+    def eef(self, obs):
+        return np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+
+    # ----- control
+    def action(self, obs, target, grip):
+        err = target - self.eef(obs)
+        trans = np.clip(self.gain * err / TRANS_SCALE, -self.speed, self.speed)
+        R = _quat_xyzw_to_mat(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
+        rot = np.clip(_axis_angle(DOWN @ R.T) / ROT_SCALE * 0.8, -0.5, 0.5)
+        a = np.concatenate([trans, rot, [grip]])
+        return np.clip(a, -1.0, 1.0).astype(np.float32).astype(np.float64)
+
+    def grasp_point(self, side=None):
+        lo, hi = self.obj_extent()
+        centre = self.obj_pos()
+        width_y = hi[1] - lo[1]
+        xy = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2])
+        height = hi[2] - lo[2]
+        if width_y > GRIPPER_OPEN_WIDTH:
+            # Rim grasp: the wall on the side along y that is further from other objects.
+            r = width_y / 2 - 0.012
+            if side is None:
+                best, side = -1.0, 1.0
+                for s in (1.0, -1.0):
+                    p = xy + np.array([0.0, s * r])
+                    d = min((np.linalg.norm(p - self.sim.data.body_xpos[self.inner.obj_body_id[o]][:2])
+                             for o in self.inner.objects_dict if o not in (self.obj, self.dest)), default=1.0)
+                    if d > best:
+                        best, side = d, s
+            self.side = side
+            xy = xy + np.array([0.0, side * r])
+            z = hi[2] - 0.028 - self.depth
+            self.rim = True
+        else:
+            z = max(lo[2] + 0.02, min(hi[2] - 0.025, lo[2] + 0.55 * height)) - self.depth
+            self.rim = False
+        xy = xy + self.jitter * (0.3 if self.rim else 1.0)
+        return np.array([xy[0], xy[1], z]), lo, hi, centre
+
+    def run(self, step_fn, obs, max_steps):
+        """Runs the phases; returns (actions, success, phase reached, steps)."""
+        actions = []
+        state = {"obs": obs, "done": False}
+
+        def act(target, grip):
+            a = self.action(state["obs"], target, grip)
+            obs, done = step_fn(a)
+            actions.append(a)
+            state["obs"], state["done"] = obs, done
+            return done or len(actions) >= max_steps
+
+        self.trace = []
+
+        def go(target_fn, grip, tol, limit, tol_z=None):
+            """Moves until within tolerance (xy and z), stalled, or `limit` steps."""
+            recent = []
+            for _ in range(limit):
+                target = target_fn()
+                eef = self.eef(state["obs"])
+                err = target - eef
+                if np.linalg.norm(err[:2]) < tol and abs(err[2]) < (tol_z or tol):
+                    break
+                recent.append(eef)
+                if len(recent) > 8 and np.linalg.norm(recent[-1] - recent[-9]) < 0.002:
+                    break  # blocked (e.g. the object touches its support): go on from here
+                if act(target, grip):
+                    return True
+            self.trace.append((phase, len(actions), self.eef(state["obs"]).round(3).tolist(),
+                               self.obj_pos().round(3).tolist(), np.round(target_fn(), 3).tolist()))
+            return False
+
+        def hold(target, grip, n):
+            for _ in range(n):
+                if act(target, grip):
+                    return True
+            return False
+
+        grasp, lo, hi, _ = self.grasp_point()
+        top = hi[2]
+        approach_z = max(self.eef(obs)[2], top + self.above)
+        side = None
+        for _try in range(2):
+            phase = "approach"
+            if go(lambda: np.array([grasp[0], grasp[1], approach_z]), -1.0, 0.008, 120, 0.02):
+                return actions, state["done"], phase
+            phase = "descend"
+            # Re-aim at the object as it is now (it may have settled since the reset).
+            grasp, lo, hi, _ = self.grasp_point(side)
+            if go(lambda: grasp, -1.0, 0.005, 80, 0.006):
+                return actions, state["done"], phase
+            if not self.rim or self.eef(state["obs"])[2] < grasp[2] + 0.015:
+                break
+            # Blocked above the rim (a wall, a drawer): back up and take the other side.
+            phase = "back up"
+            up = self.eef(state["obs"]).copy()
+            up[2] = approach_z
+            if go(lambda: up, -1.0, 0.01, 40, 0.015):
+                return actions, state["done"], phase
+            side = -self.side
+            grasp, lo, hi, _ = self.grasp_point(side)
+        phase = "close"
+        if hold(grasp, 1.0, self.close_steps):
+            return actions, state["done"], phase
+        obj_z0 = self.obj_pos()[2]
+        dest_xy, dest_top = self.dest_geometry()
+        # Carry height: the object's bottom clears the destination's top (and what it lifted from).
+        grasp_above_bottom = self.eef(state["obs"])[2] - lo[2]
+        carry_z = max(dest_top, top) + grasp_above_bottom + self.lift_margin
+        phase = "lift"
+        here = self.eef(state["obs"]).copy()
+        if go(lambda: np.array([here[0], here[1], carry_z]), 1.0, 0.01, 80, 0.015):
+            return actions, state["done"], phase
+        if self.obj_pos()[2] < obj_z0 + 0.02:
+            return actions, state["done"], "lift (object not lifted)"
+        phase = "carry"
+
+        def carry_target():
+            offset = self.eef(state["obs"])[:2] - self.obj_pos()[:2]
+            xy = dest_xy + self.place_jitter + offset
+            return np.array([xy[0], xy[1], carry_z])
+
+        if go(carry_target, 1.0, 0.008, 150, 0.02):
+            return actions, state["done"], phase
+        phase = "lower"
+        if self.pred == "on":
+            place_bottom = dest_top + 0.01
+        else:
+            place_bottom = dest_top + 0.02
+        place_z = place_bottom + grasp_above_bottom
+
+        def lower_target():
+            t = carry_target()
+            t[2] = place_z
+            return t
+
+        if go(lower_target, 1.0, 0.01, 80, 0.008):
+            return actions, state["done"], phase
+        phase = "open"
+        here = self.eef(state["obs"]).copy()
+        if hold(here, -1.0, self.open_steps):
+            return actions, state["done"], phase
+        phase = "retreat"
+        up = here + np.array([0.0, 0.0, 0.12])
+        while len(actions) < max_steps:
+            if act(up, -1.0):
+                break
+        return actions, state["done"], phase

@@ -1,0 +1,646 @@
+//! `fram-eval collect`: demonstrations from the scripted pick-and-place expert
+//! (`scripts/sim/expert.py`) in the real LIBERO simulator, written in the LIBERO HDF5 schema.
+//!
+//! Owns the EXPERT request, the attempt scheduler over simulator workers, the per-task output
+//! files and resume. An attempt `a` of a task starts from a seeded random reset (seed
+//! `--seed + a`: LIBERO samples fixture and object placements), never from the benchmark's init
+//! states. The worker runs the expert without rendering and returns its actions and the settled
+//! first state; a successful attempt is then replayed here like `fram-eval replay` (seeded reset to
+//! `states[0]`, the actions open loop, every frame rendered at `--render` px) and kept only when
+//! the replay reaches LIBERO's success check too, so the stored actions reproduce success from
+//! `states[0]`. Frame t is the observation before `actions[t]` (`data@obs_alignment =
+//! "before_action"`). Demos are kept in attempt order (the same file for any `--workers`).
+//!
+//! Files: `OUT/<task_name>_demo.hdf5`, built under a hidden staging name and renamed when the task
+//! is complete; a task whose file exists with at least `--episodes` demos is skipped.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+
+use super::protocol::{ElemType, Kind, Message};
+use super::replay::{replayed_record, ReplayError};
+use super::worker::{Render, SimError, Worker, WorkerSetup};
+use crate::data::labels_file::{put_attr, put_str};
+use crate::data::libero::{Ctx, DataError, LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
+use crate::data::libero_writer::{DemoRecord, LiberoWriter, DATA_STR_ATTRS};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    /// The task's goal is not one the expert can do (e.g. opening a drawer).
+    #[error("the scripted expert cannot do {0}")]
+    Unsupported(String),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("{path}: {action}: {source}")]
+    Io {
+        path: String,
+        action: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// What to collect.
+#[derive(Debug, Clone)]
+pub struct CollectOptions {
+    pub suite: String,
+    /// Task ids (default: all of the suite).
+    pub tasks: Option<Vec<usize>>,
+    /// Successful demos per task.
+    pub episodes: usize,
+    /// Camera size of both views.
+    pub render: usize,
+    pub out: PathBuf,
+    /// Seed of attempt 0 (attempt a uses `seed + a`).
+    pub seed: u64,
+    /// Attempts per task (default 3 × episodes).
+    pub max_attempts: Option<usize>,
+    /// Step limit of one expert episode.
+    pub max_steps: usize,
+    pub workers: usize,
+}
+
+/// One EXPERT reply.
+#[derive(Debug, Clone)]
+pub struct ExpertEpisode {
+    pub seed: u64,
+    pub success: bool,
+    pub steps: usize,
+    /// The expert's last phase (e.g. `retreat`, or where it gave up).
+    pub phase: String,
+    pub goal: String,
+    pub actions: Vec<[f64; 7]>,
+    /// `states[0]`: the settled scene after the seeded reset.
+    pub init_state: Vec<f64>,
+    pub model_xml: String,
+    pub expert_s: f64,
+    /// The `data` string attributes of a demo file of this env.
+    pub dataset_attrs: Vec<(String, String)>,
+}
+
+/// Sends EXPERT `{seed, max_steps}` to a worker whose env was opened for a benchmark task.
+/// An unsupported goal is [`CollectError::Unsupported`].
+pub fn expert_episode(
+    w: &mut Worker,
+    seed: u64,
+    max_steps: usize,
+    timeout: Duration,
+) -> Result<ExpertEpisode, CollectError> {
+    let seed = seed & 0xffff_ffff;
+    let m = Message::new(
+        Kind::Expert,
+        json!({"seed": seed, "max_steps": max_steps, "with_attrs": true}),
+    );
+    let what = format!("EXPERT seed {seed}");
+    let r = match w.request(m, Kind::ExpertDone, &what, timeout) {
+        Ok(r) => r,
+        Err(SimError::Remote {
+            code: Some(c),
+            message,
+            ..
+        }) if c == "unsupported" => return Err(CollectError::Unsupported(message)),
+        Err(e) => return Err(e.into()),
+    };
+    let bad = |e: super::protocol::ProtocolError| {
+        CollectError::Invalid(format!("worker {}: {what} reply: {e}", w.id()))
+    };
+    let steps = r.meta_u64("steps").map_err(bad)? as usize;
+    let acts = r
+        .require("actions", ElemType::F64, &[Some(steps), Some(7)])
+        .and_then(|a| a.to_f64())
+        .map_err(bad)?;
+    let init_state = r
+        .require("init_state", ElemType::F64, &[None])
+        .and_then(|a| a.to_f64())
+        .map_err(bad)?;
+    let xml = r.require("model_xml", ElemType::U8, &[None]).map_err(bad)?;
+    let model_xml = String::from_utf8(xml.data.clone())
+        .map_err(|e| CollectError::Invalid(format!("{what}: model_xml is not UTF-8: {e}")))?;
+    let mut dataset_attrs = Vec::new();
+    if let Some(Value::Object(a)) = r.meta.get("dataset_attrs") {
+        for k in DATA_STR_ATTRS {
+            let v = a.get(k).and_then(Value::as_str).ok_or_else(|| {
+                CollectError::Invalid(format!("{what}: dataset_attrs has no string {k}"))
+            })?;
+            dataset_attrs.push((k.to_string(), v.to_string()));
+        }
+    }
+    Ok(ExpertEpisode {
+        seed,
+        success: r.meta_bool("success").map_err(bad)?,
+        steps,
+        phase: r.meta_str("phase").unwrap_or("").to_owned(),
+        goal: r.meta_str("goal").unwrap_or("").to_owned(),
+        actions: acts
+            .chunks_exact(7)
+            .map(|c| std::array::from_fn(|j| c[j]))
+            .collect(),
+        init_state,
+        model_xml,
+        expert_s: r.meta_f64("expert_s").unwrap_or(0.0),
+        dataset_attrs,
+    })
+}
+
+/// The outcome of one attempt.
+#[derive(Debug, Clone)]
+pub struct Attempt {
+    pub task_id: usize,
+    pub attempt: usize,
+    pub seed: u64,
+    pub expert_success: bool,
+    /// `None` when the expert failed (nothing replayed).
+    pub replay_success: Option<bool>,
+    pub steps: usize,
+    pub phase: String,
+    pub expert_s: f64,
+    pub replay_s: f64,
+}
+
+/// Per task.
+#[derive(Debug, Clone)]
+pub struct TaskReport {
+    pub task_id: usize,
+    pub task_name: String,
+    pub file: PathBuf,
+    /// Demos in the file.
+    pub demos: usize,
+    /// The file was there already with enough demos.
+    pub skipped: bool,
+    pub attempts: usize,
+    pub expert_successes: usize,
+    /// Expert successes whose replay did not succeed (left out).
+    pub replay_failures: usize,
+    pub expert_s: f64,
+    pub replay_s: f64,
+    pub seconds: f64,
+}
+
+/// Progress callbacks (called from the collecting thread).
+pub trait CollectProgress: Sync {
+    /// A task starts: `target` demos wanted, at most `max_attempts` attempts.
+    fn task_started(&self, task_id: usize, name: &str, target: usize, max_attempts: usize);
+    /// An attempt finished (in attempt order); `kept` demos so far.
+    fn attempt(&self, a: &Attempt, kept: usize);
+    fn task_done(&self, r: &TaskReport);
+    fn warn(&self, message: &str);
+}
+
+/// The file a task's demos go to.
+pub fn task_file(out: &Path, task_name: &str) -> PathBuf {
+    out.join(format!("{task_name}_demo.hdf5"))
+}
+
+/// Number of demos of an existing complete task file (None if there is none).
+fn existing_demos(path: &Path) -> Result<Option<usize>, CollectError> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let f = LiberoFile::open(path)?;
+    Ok(Some(f.demo_names().len()))
+}
+
+/// Runs `collect` over the selected tasks.
+pub fn collect(
+    opts: &CollectOptions,
+    setup: &WorkerSetup,
+    progress: &dyn CollectProgress,
+    stop: &AtomicBool,
+) -> Result<Vec<TaskReport>, CollectError> {
+    if opts.episodes == 0 {
+        return Err(CollectError::Invalid(
+            "--episodes must be at least 1".into(),
+        ));
+    }
+    if !(16..=2048).contains(&opts.render) {
+        return Err(CollectError::Invalid(format!(
+            "--render {}: expected 16..2048",
+            opts.render
+        )));
+    }
+    if opts.max_steps == 0 || opts.max_steps > 5000 {
+        return Err(CollectError::Invalid("--max-steps must be 1..5000".into()));
+    }
+    let max_attempts = opts.max_attempts.unwrap_or(3 * opts.episodes);
+    if max_attempts < opts.episodes {
+        return Err(CollectError::Invalid(format!(
+            "--max-attempts {max_attempts} is below --episodes {}",
+            opts.episodes
+        )));
+    }
+    std::fs::create_dir_all(&opts.out).map_err(|source| CollectError::Io {
+        path: opts.out.display().to_string(),
+        action: "creating the output directory",
+        source,
+    })?;
+    // The worker that lists the tasks goes on to collect the first one (saves a start-up).
+    let mut lister = Worker::spawn(setup, 0)?;
+    let tasks = lister.list_tasks(&[opts.suite.as_str()])?;
+    let spare = std::sync::Mutex::new(Some(lister));
+    if tasks.is_empty() {
+        return Err(CollectError::Invalid(format!(
+            "suite {} has no tasks",
+            opts.suite
+        )));
+    }
+    let selected: Vec<_> = match &opts.tasks {
+        Some(ids) => {
+            if let Some(bad) = ids.iter().find(|i| **i >= tasks.len()) {
+                return Err(CollectError::Invalid(format!(
+                    "--tasks {bad}: {} has tasks 0..{}",
+                    opts.suite,
+                    tasks.len() - 1
+                )));
+            }
+            ids.iter().map(|i| tasks[*i].clone()).collect()
+        }
+        None => tasks,
+    };
+    let mut reports = Vec::new();
+    for task in &selected {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let file = task_file(&opts.out, &task.name);
+        if let Some(n) = existing_demos(&file)? {
+            if n >= opts.episodes {
+                let r = TaskReport {
+                    task_id: task.task_id,
+                    task_name: task.name.clone(),
+                    file,
+                    demos: n,
+                    skipped: true,
+                    attempts: 0,
+                    expert_successes: 0,
+                    replay_failures: 0,
+                    expert_s: 0.0,
+                    replay_s: 0.0,
+                    seconds: 0.0,
+                };
+                progress.task_done(&r);
+                reports.push(r);
+                continue;
+            }
+            progress.warn(&format!(
+                "{} has {n} demos, fewer than --episodes {}: collecting the task again (the file is replaced when done)",
+                file.display(),
+                opts.episodes
+            ));
+        }
+        progress.task_started(task.task_id, &task.name, opts.episodes, max_attempts);
+        let r = collect_task(
+            opts,
+            setup,
+            task.task_id,
+            &task.name,
+            &file,
+            max_attempts,
+            &spare,
+            progress,
+            stop,
+        )?;
+        progress.task_done(&r);
+        reports.push(r);
+    }
+    if let Some(w) = spare.into_inner().ok().flatten() {
+        w.close();
+    }
+    Ok(reports)
+}
+
+/// What a worker thread sends back per attempt.
+type AttemptResult = Result<(Attempt, Option<(DemoRecord, Vec<(String, String)>)>), CollectError>;
+
+/// One attempt: the expert, then (on success) the rendered replay.
+fn run_attempt(
+    w: &mut Worker,
+    setup: &WorkerSetup,
+    opts: &CollectOptions,
+    task_id: usize,
+    attempt: usize,
+) -> AttemptResult {
+    let seed = opts.seed.wrapping_add(attempt as u64) & 0xffff_ffff;
+    let ep = expert_episode(w, seed, opts.max_steps, setup.timeout)?;
+    let mut a = Attempt {
+        task_id,
+        attempt,
+        seed,
+        expert_success: ep.success,
+        replay_success: None,
+        steps: ep.steps,
+        phase: ep.phase.clone(),
+        expert_s: ep.expert_s,
+        replay_s: 0.0,
+    };
+    if !ep.success || ep.actions.is_empty() {
+        return Ok((a, None));
+    }
+    let t0 = Instant::now();
+    let reset = w.reset_state_seeded(&ep.init_state, Some(seed), true)?;
+    let acts: Vec<[f32; 7]> = ep
+        .actions
+        .iter()
+        .map(|r| std::array::from_fn(|j| r[j] as f32))
+        .collect();
+    let obs = w.step(&acts, Render::Every, true, true)?;
+    a.replay_s = t0.elapsed().as_secs_f64();
+    a.replay_success = Some(obs.success);
+    if !obs.success {
+        return Ok((a, None));
+    }
+    a.steps = obs.steps;
+    let flip = ep
+        .dataset_attrs
+        .iter()
+        .any(|(k, v)| k == "macros_image_convention" && v == "opengl");
+    let record = replayed_record(
+        String::new(),
+        ep.model_xml,
+        ep.init_state,
+        &ep.actions,
+        &reset,
+        &obs,
+        opts.render,
+        flip,
+    )?;
+    Ok((a, Some((record, ep.dataset_attrs))))
+}
+
+/// A worker with the task's env open.
+fn open_worker(
+    setup: &WorkerSetup,
+    id: usize,
+    opts: &CollectOptions,
+    task_id: usize,
+) -> Result<Worker, CollectError> {
+    let mut w = Worker::spawn(setup, id)?;
+    w.open_task(&opts.suite, task_id, opts.render, opts.seed)?;
+    Ok(w)
+}
+
+/// Collects one task into `file` (staged, renamed when complete).
+#[allow(clippy::too_many_arguments)]
+fn collect_task(
+    opts: &CollectOptions,
+    setup: &WorkerSetup,
+    task_id: usize,
+    name: &str,
+    file: &Path,
+    max_attempts: usize,
+    spare: &std::sync::Mutex<Option<Worker>>,
+    progress: &dyn CollectProgress,
+    stop: &AtomicBool,
+) -> Result<TaskReport, CollectError> {
+    let t0 = Instant::now();
+    let staging = opts.out.join(format!(".{name}_demo.hdf5.collecting"));
+    if staging.exists() {
+        std::fs::remove_file(&staging).map_err(|source| CollectError::Io {
+            path: staging.display().to_string(),
+            action: "removing a stale staging file",
+            source,
+        })?;
+    }
+    let next = AtomicUsize::new(0);
+    let done = AtomicBool::new(false);
+    let workers = opts.workers.clamp(1, max_attempts);
+    let mut report = TaskReport {
+        task_id,
+        task_name: name.to_owned(),
+        file: file.to_path_buf(),
+        demos: 0,
+        skipped: false,
+        attempts: 0,
+        expert_successes: 0,
+        replay_failures: 0,
+        expert_s: 0.0,
+        replay_s: 0.0,
+        seconds: 0.0,
+    };
+    let mut writer: Option<LiberoWriter> = None;
+    let mut seeds: Vec<u64> = Vec::new();
+    let result = std::thread::scope(|scope| -> Result<(), CollectError> {
+        let (tx, rx) = mpsc::channel::<(usize, AttemptResult)>();
+        for id in 0..workers {
+            let tx = tx.clone();
+            let (next, done) = (&next, &done);
+            scope.spawn(move || {
+                // A started worker without an env yet (the one that listed the tasks), if any.
+                let mut fresh: Option<Worker> = spare.lock().ok().and_then(|mut s| s.take());
+                let mut w: Option<Worker> = None;
+                loop {
+                    if done.load(Ordering::Relaxed) || stop.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let a = next.fetch_add(1, Ordering::SeqCst);
+                    if a >= max_attempts {
+                        break;
+                    }
+                    // A worker that dies or hangs is restarted and the attempt retried once.
+                    let mut r = None;
+                    for _try in 0..2 {
+                        let opened = match (w.take(), fresh.take()) {
+                            (Some(x), _) => Ok(x),
+                            (None, Some(mut x)) => x
+                                .open_task(&opts.suite, task_id, opts.render, opts.seed)
+                                .map(|_| x)
+                                .map_err(CollectError::from),
+                            (None, None) => open_worker(setup, id, opts, task_id),
+                        };
+                        let mut worker = match opened {
+                            Ok(x) => x,
+                            Err(e) => {
+                                r = Some(Err(e));
+                                break;
+                            }
+                        };
+                        let out = run_attempt(&mut worker, setup, opts, task_id, a);
+                        let lost = matches!(&out, Err(CollectError::Sim(e)) if e.worker_lost());
+                        if !lost {
+                            w = Some(worker);
+                        }
+                        r = Some(out);
+                        if !lost {
+                            break;
+                        }
+                    }
+                    let r = r.unwrap_or_else(|| {
+                        Err(CollectError::Invalid("attempt did not run".into()))
+                    });
+                    let fatal = r.is_err();
+                    if tx.send((a, r)).is_err() || fatal {
+                        break;
+                    }
+                }
+                for w in [w, fresh].into_iter().flatten() {
+                    w.close();
+                }
+            });
+        }
+        drop(tx);
+        // Results in attempt order.
+        let mut pending: BTreeMap<usize, AttemptResult> = BTreeMap::new();
+        let mut next_to_take = 0usize;
+        let mut first_err: Option<CollectError> = None;
+        for (a, r) in rx {
+            pending.insert(a, r);
+            while let Some(r) = pending.remove(&next_to_take) {
+                next_to_take += 1;
+                if done.load(Ordering::Relaxed) || first_err.is_some() {
+                    continue;
+                }
+                match r {
+                    Err(e) => {
+                        done.store(true, Ordering::Relaxed);
+                        first_err = Some(e);
+                    }
+                    Ok((att, rec)) => {
+                        report.attempts += 1;
+                        report.expert_s += att.expert_s;
+                        report.replay_s += att.replay_s;
+                        if att.expert_success {
+                            report.expert_successes += 1;
+                        }
+                        if att.replay_success == Some(false) {
+                            report.replay_failures += 1;
+                        }
+                        if let Some((mut record, attrs)) = rec {
+                            record.name = format!("demo_{}", report.demos);
+                            let written = match writer.as_mut() {
+                                Some(w) => w.write_demo(&record).map_err(CollectError::from),
+                                None => new_writer(&staging, attrs).and_then(|mut w| {
+                                    w.write_demo(&record)?;
+                                    writer = Some(w);
+                                    Ok(())
+                                }),
+                            };
+                            if let Err(e) = written {
+                                done.store(true, Ordering::Relaxed);
+                                first_err = Some(e);
+                                continue;
+                            }
+                            report.demos += 1;
+                            seeds.push(att.seed);
+                        }
+                        progress.attempt(&att, report.demos);
+                        if report.demos >= opts.episodes {
+                            done.store(true, Ordering::Relaxed);
+                        }
+                    }
+                }
+            }
+        }
+        match first_err {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    });
+    result?;
+    report.seconds = t0.elapsed().as_secs_f64();
+    if stop.load(Ordering::Relaxed) && report.demos < opts.episodes {
+        // Interrupted: nothing is kept (the temporary file is removed with the writer).
+        return Err(CollectError::Invalid(format!(
+            "interrupted: task {task_id} ({name}) left unfinished"
+        )));
+    }
+    match writer {
+        Some(w) => {
+            let staged = w.finish()?;
+            let info = json!({
+                "generator": format!("fram-eval collect {}", env!("CARGO_PKG_VERSION")),
+                "expert": "scripts/sim/expert.py (scripted pick-and-place, privileged object poses)",
+                "suite": opts.suite,
+                "task_id": task_id,
+                "task_name": name,
+                "starts": "seeded random resets (env.seed(seed); env.reset(); settle); never the benchmark's init states",
+                "seeds": seeds,
+                "attempts": report.attempts,
+                "expert_successes": report.expert_successes,
+                "replay_failures": report.replay_failures,
+                "max_steps": opts.max_steps,
+                "render": opts.render,
+            });
+            annotate(&staged, &info, &seeds)?;
+            std::fs::rename(&staged, file).map_err(|source| CollectError::Io {
+                path: file.display().to_string(),
+                action: "renaming the finished file into place",
+                source,
+            })?;
+        }
+        None => progress.warn(&format!(
+            "task {task_id} ({name}): no successful demo in {} attempts; no file written",
+            report.attempts
+        )),
+    }
+    Ok(report)
+}
+
+fn new_writer(staging: &Path, attrs: Vec<(String, String)>) -> Result<LiberoWriter, CollectError> {
+    if attrs.len() != DATA_STR_ATTRS.len() {
+        return Err(CollectError::Invalid(
+            "the EXPERT reply carried no dataset attributes".into(),
+        ));
+    }
+    let mut attrs = attrs;
+    attrs.push((
+        OBS_ALIGNMENT_ATTR.to_string(),
+        ObsAlignment::BeforeAction.as_str().to_string(),
+    ));
+    Ok(LiberoWriter::create(staging, &attrs)?)
+}
+
+/// Adds what the LIBERO writer does not know: `data@collect` (JSON) and each demo's `seed`.
+fn annotate(path: &Path, info: &Value, seeds: &[u64]) -> Result<(), CollectError> {
+    let ctx = Ctx::new(path);
+    let f = hdf5::File::open_rw(path).map_err(|e| ctx.h5("/", e))?;
+    let data = f.group("data").map_err(|e| ctx.h5("data", e))?;
+    put_str(&data, &ctx, "collect", &info.to_string())?;
+    for (i, seed) in seeds.iter().enumerate() {
+        let path = format!("data/demo_{i}");
+        let g = f.group(&path).map_err(|e| ctx.h5(&path, e))?;
+        put_attr(&g, &ctx, "seed", &(*seed as i64))?;
+    }
+    drop(data);
+    f.flush().map_err(|e| ctx.h5("/", e))?;
+    f.close().map_err(|e| ctx.h5("/", e))?;
+    // The data must be on disk before the rename makes the file visible.
+    std::fs::File::open(path)
+        .and_then(|h| h.sync_all())
+        .map_err(|source| CollectError::Io {
+            path: path.display().to_string(),
+            action: "syncing",
+            source,
+        })?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_files_are_named_like_libero_datasets() {
+        assert_eq!(
+            task_file(Path::new("/d"), "pick_up_x"),
+            PathBuf::from("/d/pick_up_x_demo.hdf5")
+        );
+    }
+
+    #[test]
+    fn a_missing_file_has_no_demos() {
+        let dir = tempfile::tempdir().expect("tmp");
+        assert_eq!(
+            existing_demos(&dir.path().join("x.hdf5")).expect("none"),
+            None
+        );
+    }
+}

@@ -1,0 +1,133 @@
+//! `fram-eval collect` end to end in the real LIBERO simulator (the venv of
+//! `scripts/setup-sim.sh`): one scripted-expert demo of LIBERO-Spatial task 0 at 64 px, read back
+//! with fram's LIBERO reader and labelled; the re-run skips the finished task; a task whose goal is
+//! not On/In fails naming the goal.
+use std::path::Path;
+use std::process::{Command, Output};
+
+use fram::data::libero::{LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
+
+const TASK0: &str =
+    "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate";
+
+fn eval_bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_fram-eval"));
+    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
+    c
+}
+
+fn collect_cmd(out: &Path, suite: &str, task: usize) -> Command {
+    let mut c = eval_bin();
+    c.args(["collect", "--suite", suite, "--tasks"])
+        .arg(task.to_string())
+        .args(["--episodes", "1", "--max-attempts", "2", "--render", "64"])
+        .args(["--max-steps", "250"])
+        .arg("--out")
+        .arg(out);
+    c
+}
+
+fn run_ok(c: &mut Command) -> Output {
+    let out = c.output().expect("run fram-eval");
+    if !out.status.success() {
+        panic!(
+            "fram-eval failed ({}):\nstdout:\n{}\nstderr:\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    out
+}
+
+#[test]
+fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("demos");
+    run_ok(&mut collect_cmd(&out, "libero_spatial", 0));
+    let file = out.join(format!("{TASK0}_demo.hdf5"));
+    let f = LiberoFile::open(&file).expect("the task's demo file");
+    assert_eq!(f.demo_names(), ["demo_0"]);
+    for view in ["agentview", "eye_in_hand"] {
+        assert_eq!(
+            f.image_size("demo_0", view).expect("size"),
+            (64, 64),
+            "{view}"
+        );
+    }
+    let p = f.read_poses("demo_0").expect("poses");
+    assert!(
+        p.frames() > 20 && p.frames() <= 250,
+        "{} frames",
+        p.frames()
+    );
+    for a in &p.actions {
+        assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)), "{a:?}");
+    }
+    // The gripper closed on the object at some point.
+    assert!(p.actions.iter().any(|a| a[6] > 0.5));
+    assert_eq!(
+        f.data_str_attr(OBS_ALIGNMENT_ATTR).expect("alignment attr"),
+        "before_action"
+    );
+    assert_eq!(
+        f.obs_alignment("demo_0").expect("alignment"),
+        ObsAlignment::BeforeAction
+    );
+    assert_eq!(f.image_convention().expect("convention"), "opengl");
+    assert!(f
+        .bddl_file_name()
+        .expect("bddl")
+        .ends_with(&format!("{TASK0}.bddl")));
+    let (states, sdim) = f.read_states("demo_0").expect("states");
+    assert_eq!(states.len(), sdim * p.frames());
+    let h5 = hdf5::File::open(&file).expect("hdf5");
+    let seed: i64 = h5
+        .group("data/demo_0")
+        .and_then(|g| g.attr("seed"))
+        .and_then(|a| a.read_scalar())
+        .expect("demo seed");
+    assert!((0..2).contains(&seed), "{seed}");
+    drop(h5);
+    // Nothing but the finished file (and the worker logs) is left.
+    let names: Vec<String> = std::fs::read_dir(&out)
+        .expect("dir")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+    // It labels like any LIBERO file.
+    let labels = tmp.path().join("labels");
+    fram::label::job::label_file(&file, &labels, &Default::default(), &|| {}).expect("labels");
+
+    // The same command again keeps the finished file.
+    let before = std::fs::metadata(&file)
+        .and_then(|m| m.modified())
+        .expect("mtime");
+    let again = run_ok(&mut collect_cmd(&out, "libero_spatial", 0));
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(err.contains("skipped"), "{err}");
+    let after = std::fs::metadata(&file)
+        .and_then(|m| m.modified())
+        .expect("mtime");
+    assert_eq!(before, after);
+}
+
+#[test]
+fn a_task_the_expert_cannot_do_fails_naming_its_goal() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    // LIBERO-Goal task 0: "open the middle drawer of the cabinet", goal (Open ...).
+    let o = collect_cmd(tmp.path(), "libero_goal", 0)
+        .output()
+        .expect("run");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("open_the_middle_drawer_of_the_cabinet")
+            && err.to_lowercase().contains("(open wooden_cabinet_1"),
+        "{err}"
+    );
+    assert!(!tmp
+        .path()
+        .join("open_the_middle_drawer_of_the_cabinet_demo.hdf5")
+        .exists());
+}
