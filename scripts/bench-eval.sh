@@ -12,10 +12,16 @@ EPISODES="${EVAL_EPISODES:-2}"
 WORKERS="${EVAL_WORKERS:-2}"
 cargo build --release --locked --bins
 rm -rf "$OUT" && mkdir -p "$OUT"
+# `init` takes the action/state statistics from the config's data: the labelled bundled sample.
+./target/release/fram-label libero tests/fixtures/libero --out "$OUT/labels"
+data() { sed -e '/^\[data\]/,$d' -e 's/^val_episodes_per_task = .*/val_episodes_per_task = 1/' "$1"
+  printf '[data]\ndemos = ["tests/fixtures/libero"]\nlabels = "%s"\n' "$OUT/labels"; }
 # The paper model with a random text encoder and a random ResNet (no hub downloads).
-sed -e 's/^text = .*/text = { random_seed = 0 }/' -e '/^resnet = /d' configs/paper.toml > "$OUT/paper-random.toml"
+sed -e 's/^text = .*/text = { random_seed = 0 }/' -e '/^resnet = /d' configs/paper.toml > "$OUT/paper.tmp"
+data "$OUT/paper.tmp" > "$OUT/paper-random.toml"
+data configs/tiny.toml > "$OUT/tiny.toml"
 for name in tiny paper; do
-  cfg=configs/tiny.toml
+  cfg="$OUT/tiny.toml"
   [ "$name" = paper ] && cfg="$OUT/paper-random.toml"
   ./target/release/fram-train init --config "$cfg" --out "$OUT/$name-ckpt/model"
   ./target/release/fram-eval --checkpoint "$OUT/$name-ckpt/model" --suite libero_spatial --tasks 0 \

@@ -89,7 +89,9 @@ fn tiny_run_learns_writes_metrics_and_checkpoints_that_serve() {
             / l.len() as f64
     };
     let (first, last) = (mean(&lines[..3]), mean(&lines[35..]));
-    assert!(last * 3.0 < first, "training loss {first} → {last}");
+    // Actions are normalised to unit scale, so L_FM starts near its noise floor (≈ 2) and the
+    // drop in 40 steps comes mostly from the trajectory terms.
+    assert!(last * 2.0 < first, "training loss {first} → {last}");
     for key in ["fm", "bc", "kp", "ori", "grad_norm", "lr", "samples_per_s"] {
         assert!(
             lines[0][key].is_number(),
@@ -267,13 +269,14 @@ fn stale_or_mismatched_labels_are_refused() {
 
 #[test]
 fn init_writes_an_untrained_checkpoint_that_serves_and_is_never_overwritten() {
-    let tmp = tempfile::tempdir().expect("tmp");
+    // The tiny config on the labelled sample: init takes the data's statistics.
+    let (tmp, cfg) = setup("");
     let name = tmp.path().join("ckpt/model");
     let init = || {
         fram_train()
             .arg("init")
             .arg("--config")
-            .arg(root().join("configs/tiny.toml"))
+            .arg(&cfg)
             .arg("--out")
             .arg(&name)
             .output()
@@ -288,6 +291,8 @@ fn init_writes_an_untrained_checkpoint_that_serves_and_is_never_overwritten() {
     let policy =
         fram::policy::Policy::from_checkpoint(&name, &candle_core::Device::Cpu).expect("loads");
     assert_eq!(policy.config().image_size, 64);
+    assert_eq!(policy.normalization().gripper_dims, vec![6]);
+    assert_eq!(policy.training_image_size(), Some(128));
     let before = std::fs::read(tmp.path().join("ckpt/model.safetensors")).expect("weights");
     let again = init();
     assert!(!again.status.success());

@@ -11,7 +11,7 @@ use super::layers::{
     cast_like, linear, sincos_2d, timestep_embedding, DecoderLayer, LayerNorm, Linear, Mlp,
     MultiHeadAttention,
 };
-use super::loss::{masked_mse, trajectory_losses};
+use super::loss::{flow_interpolation, masked_mse, trajectory_losses};
 use super::resnet::{imagenet_normalise, ResNet18Trunk, OUT_CHANNELS};
 use super::sampler::neighbourhood_mean;
 
@@ -458,22 +458,60 @@ impl Fram {
         self.compute_dtype
     }
 
+    /// The language-conditioned feature maps F_t^v of Eq. 1 for every view: `images`
+    /// (B, V, 3, S, S) in [0, 1] and e_ℓ `text_emb` (B, text_dim) → (tokens (B·V, h·w, d_v) in
+    /// the compute dtype, row-major over the h×w map, view-major within each sample; h; w).
+    /// `train` as in [`Fram::encode`] (batch-norm statistics). [`Fram::encode`] starts with it.
+    pub fn feature_maps(
+        &self,
+        images: &Tensor,
+        text_emb: &Tensor,
+        train: bool,
+    ) -> Result<(Tensor, usize, usize)> {
+        let (b, v, c, s1, s2) = images.dims5()?;
+        let e = &text_emb.to_dtype(self.compute_dtype)?;
+        let td = e.dim(1)?;
+        let e_rep = e
+            .unsqueeze(1)?
+            .broadcast_as((b, v, td))?
+            .reshape((b * v, td))?;
+        let images = images
+            .to_dtype(self.compute_dtype)?
+            .reshape((b * v, c, s1, s2))?;
+        self.vision.forward_t(&images, &e_rep, train)
+    }
+
+    /// f_local^v (Eq. 3) of view `view`: one view's feature map `f` (B, h·w, d_v), as
+    /// [`Fram::feature_maps`] gives it, read at the normalised image coordinates `q` (B, K, 2)
+    /// (the q̂ of the predicted trajectory in [`Fram::encode`]) → (B, d_v). Errors where the
+    /// variant has no f_local or `view` is out of range.
+    pub fn local_features(
+        &self,
+        view: usize,
+        f: &Tensor,
+        h: usize,
+        w: usize,
+        q: &Tensor,
+    ) -> Result<Tensor> {
+        let local = self.locals.get(view).ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "local_features: no f_local module for view {view} ({:?})",
+                self.cfg.variant
+            ))
+        })?;
+        local.forward(f, h, w, q)
+    }
+
     /// Encode an observation into the condition of the action expert.
     pub fn encode(&self, obs: &Observation, train: bool) -> Result<Condition> {
-        let (b, v, c, s1, s2) = obs.images.dims5()?;
+        let (b, v, _, _, _) = obs.images.dims5()?;
         // Mixed precision: the inputs enter in the compute dtype, every layer casts its f32
         // parameters to it at use, and the outputs leave as f32.
         let dt = self.compute_dtype;
         let e = &obs.text_emb.to_dtype(dt)?;
         let state = &obs.state.to_dtype(dt)?;
         let text_tokens = &obs.text_tokens.to_dtype(dt)?;
-        let td = e.dim(1)?;
-        let e_rep = e
-            .unsqueeze(1)?
-            .broadcast_as((b, v, td))?
-            .reshape((b * v, td))?;
-        let images = obs.images.to_dtype(dt)?.reshape((b * v, c, s1, s2))?;
-        let (f, h, w) = self.vision.forward_t(&images, &e_rep, train)?; // (B·V, hw, d)
+        let (f, h, w) = self.feature_maps(obs.images, obs.text_emb, train)?; // (B·V, hw, d)
         let d = self.cfg.d_v;
         let global = f.mean(1)?.reshape((b, v * d))?;
         let s = self.state_mlp.forward(state)?;
@@ -495,14 +533,14 @@ impl Fram {
             let z_sg = z.detach();
             let embed = self.traj_embed.as_ref().ok_or_else(missing)?;
             parts.push(embed.forward(&z_sg.reshape((b, ()))?)?);
-            for (i, local) in self.locals.iter().enumerate() {
+            for i in 0..self.locals.len() {
                 let fv = f_views.narrow(1, i, 1)?.squeeze(1)?;
                 let q = z_sg
                     .narrow(1, i, 1)?
                     .squeeze(1)?
                     .narrow(2, 0, 2)?
                     .contiguous()?;
-                parts.push(local.forward(&fv, h, w, &q)?); // f_local^v
+                parts.push(self.local_features(i, &fv, h, w, &q)?); // f_local^v
             }
             let (proj, pos_emb) = self.traj_tokens.as_ref().ok_or_else(missing)?;
             let k = self.cfg.k;
@@ -550,10 +588,9 @@ impl Fram {
     ) -> Result<Losses> {
         let (noise, tau) = (flow.a0, flow.tau);
         let cond = self.encode(obs, train)?;
-        let t = tau.reshape(((), 1, 1))?;
-        let a_tau = (noise.broadcast_mul(&(1.0 - &t)?)? + tg.actions.broadcast_mul(&t)?)?;
+        let (a_tau, target) = flow_interpolation(noise, tg.actions, tau)?;
         let v = self.velocity(&cond, &a_tau, tau)?;
-        let fm = masked_mse(&v, &(tg.actions - noise)?, tg.action_mask)?;
+        let fm = masked_mse(&v, &target, tg.action_mask)?;
         let bc = masked_mse(&self.bc(&cond)?, tg.actions, tg.action_mask)?;
         let zero = Tensor::zeros((), DType::F32, noise.device())?;
         let (kp, ori) = match &cond.traj {
@@ -575,15 +612,33 @@ impl Fram {
     pub fn sample(&self, obs: &Observation, noise: &Tensor) -> Result<(Tensor, Condition)> {
         let cond = self.encode(obs, false)?;
         let b = noise.dim(0)?;
-        let steps = self.cfg.flow_steps;
-        let dt = 1.0 / steps as f64;
-        let mut a = noise.clone();
-        for i in 0..steps {
-            let tau = Tensor::full((i as f64 * dt) as f32, b, noise.device())?;
-            a = (&a + (self.velocity(&cond, &a, &tau)? * dt)?)?;
-        }
+        let a = euler_integrate(noise, self.cfg.flow_steps, |a, tau| {
+            let tau = Tensor::full(tau as f32, b, noise.device())?;
+            self.velocity(&cond, a, &tau)
+        })?;
         Ok((a, cond))
     }
+}
+
+/// Fixed-step Euler integration of the flow ODE dA/dτ = v(A_τ, τ) (paper §III-D, "Inference")
+/// from τ = 0 (`a0` = A_0, the noise) to τ = 1 (the chunk A_1) in `steps` equal steps of
+/// Δτ = 1/steps: A ← A + Δτ·v(A, τ_i) with τ_i = i·Δτ, i = 0, …, steps − 1 (the start of each
+/// step, so τ = 1 itself is never evaluated). [`Fram::sample`] calls it with the model's velocity
+/// field; `v` may be any field, e.g. a closed-form one in tests.
+pub fn euler_integrate(
+    a0: &Tensor,
+    steps: usize,
+    mut v: impl FnMut(&Tensor, f64) -> Result<Tensor>,
+) -> Result<Tensor> {
+    if steps == 0 {
+        candle_core::bail!("euler_integrate: at least one step");
+    }
+    let dt = 1.0 / steps as f64;
+    let mut a = a0.clone();
+    for i in 0..steps {
+        a = (&a + (v(&a, i as f64 * dt)? * dt)?)?;
+    }
+    Ok(a)
 }
 
 fn missing() -> candle_core::Error {

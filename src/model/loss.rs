@@ -18,6 +18,16 @@ pub fn masked_mse(pred: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Tenso
     masked_mean(&(pred - target)?.sqr()?, mask)
 }
 
+/// The flow-matching pair of Eq. 4 for noise `a0` = A_0 and data `a1` = A_1 (B, H, d_a) at times
+/// `tau` (B,): the interpolant A_τ = (1 − τ)·A_0 + τ·A_1 and the regression target of the velocity,
+/// A_1 − A_0. τ = 0 is noise and τ = 1 data, the direction [`crate::model::fram::euler_integrate`]
+/// integrates in. Used by [`crate::model::Fram::loss`].
+pub fn flow_interpolation(a0: &Tensor, a1: &Tensor, tau: &Tensor) -> Result<(Tensor, Tensor)> {
+    let t = tau.reshape(((), 1, 1))?;
+    let a_tau = (a0.broadcast_mul(&(1.0 - &t)?)? + a1.broadcast_mul(&t)?)?;
+    Ok((a_tau, (a1 - a0)?))
+}
+
 /// Elementwise smooth-L1 (Huber with threshold β, as PyTorch): 0.5 x²/β for |x| < β, |x| − β/2
 /// otherwise, written as 0.5·m²/β + (|x| − m) with m = min(|x|, β).
 pub fn smooth_l1(x: &Tensor, beta: f64) -> Result<Tensor> {

@@ -36,6 +36,34 @@ pub struct ParamGroup {
     pub vars: Vec<(String, Var)>,
 }
 
+/// Name prefix of the pretrained ResNet-18 trunk's variables in a FRAM `VarMap`
+/// (`Fram::new` builds the trunk under `vision.trunk`, where `init_resnet18` loads the
+/// ImageNet weights): the vars the backbone learning rate applies to.
+pub const BACKBONE_PREFIX: &str = "vision.trunk.";
+
+/// The two learning-rate groups of paper §IV-A: `"backbone"` at `backbone_lr` with every var
+/// whose name starts with [`BACKBONE_PREFIX`], and `"rest"` at `lr` with all the others (the
+/// order of `vars` is kept within each group). Pass trainable vars only (no batch-norm
+/// buffers).
+pub fn backbone_groups(vars: &[(String, Var)], backbone_lr: f64, lr: f64) -> Vec<ParamGroup> {
+    let (backbone, rest): (Vec<_>, Vec<_>) = vars
+        .iter()
+        .cloned()
+        .partition(|(n, _)| n.starts_with(BACKBONE_PREFIX));
+    vec![
+        ParamGroup {
+            name: "backbone".into(),
+            lr: backbone_lr,
+            vars: backbone,
+        },
+        ParamGroup {
+            name: "rest".into(),
+            lr,
+            vars: rest,
+        },
+    ]
+}
+
 /// Hyper-parameters of Adam shared by all groups (the learning rate is per group).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdamConfig {

@@ -32,7 +32,7 @@ use crate::model::toy_text::SplitMix64;
 use crate::model::{is_buffer, FlowNoise, Fram, LossWeights, Observation, Targets};
 use crate::policy::{build_from_file, PolicyError};
 use crate::train::config::ConfigFile;
-use crate::train::optim::{Adam, AdamConfig, Ema, ParamGroup};
+use crate::train::optim::{Adam, AdamConfig, Ema};
 
 /// Why training stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -431,23 +431,8 @@ pub fn run(
         _ => model,
     };
     let vars = trainable(&varmap);
-    let (backbone, rest): (Vec<_>, Vec<_>) = vars
-        .iter()
-        .cloned()
-        .partition(|(n, _)| n.starts_with("vision.trunk."));
     let mut opt = Adam::new(
-        vec![
-            ParamGroup {
-                name: "backbone".into(),
-                lr: tc.backbone_lr,
-                vars: backbone,
-            },
-            ParamGroup {
-                name: "rest".into(),
-                lr: tc.lr,
-                vars: rest,
-            },
-        ],
+        crate::train::optim::backbone_groups(&vars, tc.backbone_lr, tc.lr),
         AdamConfig::default(),
     )?;
     let mut ema = Ema::new(&vars, tc.ema_decay)?;
