@@ -1,6 +1,7 @@
 //! FRAM in candle (§III B–D of the paper): encoders, FiLM, trajectory decoders, the
 //! trajectory-guided sampler, the flow-matching action expert, losses, ablations, parameter
 //! accounting and checkpoints.
+pub mod batchnorm;
 pub mod checkpoint;
 pub mod config;
 pub mod conv;

@@ -195,7 +195,22 @@ impl BatchNorm2d {
     /// Train mode: normalise with the batch mean and biased variance over (B, H, W) and update
     /// the running statistics (`r ← 0.9 r + 0.1 s`, unbiased variance), like torch. Eval mode:
     /// normalise with the running statistics.
+    ///
+    /// Train mode on CPU f32 runs the fused op of [`super::batchnorm`]; everything else (eval
+    /// mode, CUDA, f64, bf16/f16) the primitive implementation.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if train && super::batchnorm::is_supported(x, &self.weight, &self.bias) {
+            let (b, _, h, w) = self.check_input(x, train)?;
+            let out = super::batchnorm::batch_norm_train(x, &self.weight, &self.bias, self.eps)?;
+            self.update_running_stats(&out.mean, &out.var, b * h * w)?;
+            return Ok(out.y);
+        }
+        self.forward_t_primitive(x, train)
+    }
+
+    /// The dims of `x`, checked: `num_features` channels and, in train mode, more than one value
+    /// per channel.
+    fn check_input(&self, x: &Tensor, train: bool) -> Result<(usize, usize, usize, usize)> {
         let (b, c, h, w) = x.dims4()?;
         if c != self.num_features {
             bail!(
@@ -204,6 +219,19 @@ impl BatchNorm2d {
                 x.shape()
             );
         }
+        if train && b * h * w < 2 {
+            bail!(
+                "batch-norm in train mode needs more than one value per channel, got input {:?}",
+                x.shape()
+            );
+        }
+        Ok((b, c, h, w))
+    }
+
+    /// [`Self::forward_t`] from differentiable candle primitives (any device and dtype): the
+    /// fallback of the fused op, and its reference in tests.
+    pub(crate) fn forward_t_primitive(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (b, c, h, w) = self.check_input(x, train)?;
         let in_dtype = x.dtype();
         let work = match in_dtype {
             DType::F16 | DType::BF16 => DType::F32,
@@ -215,9 +243,6 @@ impl BatchNorm2d {
         let bias = self.bias.to_dtype(work)?.reshape(bshape)?;
         let y = if train {
             let n = b * h * w;
-            if n < 2 {
-                bail!("batch-norm in train mode needs more than one value per channel, got input {:?}", x.shape());
-            }
             let mean = x.mean_keepdim((0, 2, 3))?;
             let centred = x.broadcast_sub(&mean)?;
             let var = centred.sqr()?.mean_keepdim((0, 2, 3))?;
