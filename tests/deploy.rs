@@ -65,7 +65,7 @@ fn tiny_checkpoint(dir: &Path) -> PathBuf {
     let name = dir.join("tiny_dual");
     let (ok, text) = output(
         bin(env!("CARGO_BIN_EXE_fram-train"))
-            .args(["init", "--config"])
+            .args(["init", "--identity-normalization", "--config"])
             .arg(&cfg)
             .arg("--out")
             .arg(&name),

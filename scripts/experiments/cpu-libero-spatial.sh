@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The CPU-scale proof that fram-train learns: on one LIBERO-Spatial task, on a 2-core machine,
 #   1. collect scripted-expert demos in the real simulator (seeded random resets, never the
-#      benchmark's 50 init states), rendered at 128 px;
+#      benchmark's 50 init states), rendered at FRAM_RENDER px (96);
 #   2. label them (K = 16 trajectory labels);
 #   3. train FRAM (configs/cpu-spatial.toml) and −Traj (the same with variant = "minus-traj") for
 #      the same number of steps;
 #   4. evaluate both at two training budgets on the task's 50 official init states.
 # Usage: bash scripts/experiments/cpu-libero-spatial.sh [TASK]       (TASK: 0..9, default 0)
 # Budget knobs (environment): FRAM_DEMOS (50), FRAM_STEPS (3000), FRAM_EARLY_STEPS (1000),
-#   FRAM_EPISODES (50), FRAM_WORKERS (2), FRAM_VARIANTS ("fram minus-traj").
+#   FRAM_EPISODES (50), FRAM_WORKERS (2), FRAM_VARIANTS ("fram minus-traj"), FRAM_RENDER (96).
 # Output: out/cpu-spatial/task$TASK/ (demos, labels, runs, evaluations, results.md). Re-running
 # resumes: collected demos, finished runs and finished episodes are kept.
 set -euo pipefail
@@ -21,6 +21,7 @@ EARLY="${FRAM_EARLY_STEPS:-1000}"
 EPISODES="${FRAM_EPISODES:-50}"
 WORKERS="${FRAM_WORKERS:-2}"
 VARIANTS="${FRAM_VARIANTS:-fram minus-traj}"
+RENDER="${FRAM_RENDER:-96}"
 OUT="out/cpu-spatial/task$TASK"
 bash scripts/install-deps.sh
 bash scripts/setup-sim.sh
@@ -31,7 +32,7 @@ t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 
 stamp "collecting $DEMOS demos of libero_spatial task $TASK"
-$BIN/fram-eval collect --suite libero_spatial --tasks "$TASK" --episodes "$DEMOS" --render 128 \
+$BIN/fram-eval collect --suite libero_spatial --tasks "$TASK" --episodes "$DEMOS" --render "$RENDER" \
   --workers "$WORKERS" --out "$OUT/demos"
 stamp "labelling"
 $BIN/fram-label libero "$OUT/demos" --out "$OUT/labels"

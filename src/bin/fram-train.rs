@@ -73,6 +73,11 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Write identity action/state statistics (mean 0, std 1) instead of computing them from
+        /// the config's [data]: for benchmarks and smoke tests of untrained checkpoints only (the
+        /// actions are then in the model's unscaled output units).
+        #[arg(long)]
+        identity_normalization: bool,
     },
     /// Draw the curves of a run's metrics.jsonl to RUN/curves.png (or --out).
     Plot {
@@ -87,7 +92,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Params { config }) => params(&config),
-        Some(Cmd::Init { config, out, seed }) => init(&config, &out, seed),
+        Some(Cmd::Init {
+            config,
+            out,
+            seed,
+            identity_normalization,
+        }) => init(&config, &out, seed, identity_normalization),
         Some(Cmd::Plot { run, out }) => plot(&run, out),
         None => train(cli.train),
     };
@@ -175,7 +185,7 @@ fn plot(run: &Path, out: Option<PathBuf>) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn init(config: &Path, out: &Path, seed: u64) -> Result<ExitCode> {
+fn init(config: &Path, out: &Path, seed: u64, identity: bool) -> Result<ExitCode> {
     let file = ConfigFile::load(config)?;
     let (weights, _) = fram::model::checkpoint::paths(out);
     if weights.exists() {
@@ -183,24 +193,32 @@ fn init(config: &Path, out: &Path, seed: u64) -> Result<ExitCode> {
     }
     let m = &file.model;
     // The statistics come from the config's data, as training would compute them.
-    let ds = fram::data::dataset::Dataset::open(
-        &file.data.demos,
-        file.data.labels.as_deref(),
-        &fram::data::dataset::Expect {
-            k: m.k,
-            horizon: m.horizon,
-            views: &m.views,
-            action_dim: m.action_dim,
-            state_dim: m.state_dim,
-        },
-        file.train.val_episodes_per_task,
-    )
-    .with_context(|| {
-        format!(
-            "{}: `init` computes the action/state statistics from the config's [data] (label it first)",
-            config.display()
+    let (norm, native_size) = if identity {
+        (
+            fram::data::normalize::Normalization::identity(m.action_dim, m.state_dim),
+            None,
         )
-    })?;
+    } else {
+        let ds = fram::data::dataset::Dataset::open(
+            &file.data.demos,
+            file.data.labels.as_deref(),
+            &fram::data::dataset::Expect {
+                k: m.k,
+                horizon: m.horizon,
+                views: &m.views,
+                action_dim: m.action_dim,
+                state_dim: m.state_dim,
+            },
+            file.train.val_episodes_per_task,
+        )
+        .with_context(|| {
+            format!(
+                "{}: `init` computes the action/state statistics from the config's [data] (label it first, or pass --identity-normalization for an untrained smoke-test checkpoint)",
+                config.display()
+            )
+        })?;
+        (ds.normalization().clone(), ds.native_image_size())
+    };
     let (_, varmap, _) = fram::policy::build_from_file(m, &file.weights, seed, &Device::Cpu)
         .context("building the model")?;
     let meta = fram::model::checkpoint::CheckpointMeta {
@@ -208,9 +226,9 @@ fn init(config: &Path, out: &Path, seed: u64) -> Result<ExitCode> {
         model: m.clone(),
         text_weights: file.weights.text.clone(),
         info: Default::default(),
-        normalization: Some(ds.normalization().clone()),
+        normalization: Some(norm),
         images: Some(fram::model::checkpoint::ImageProvenance {
-            native_size: ds.native_image_size(),
+            native_size,
             model_size: m.image_size,
         }),
     };
