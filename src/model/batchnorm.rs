@@ -423,25 +423,7 @@ mod tests {
     use candle_core::{Device, Var};
     use candle_nn::{VarBuilder, VarMap};
 
-    fn randn(shape: &[usize]) -> Tensor {
-        Tensor::randn(0f32, 1f32, shape, &Device::Cpu).unwrap()
-    }
-
-    /// max |a − b| / (1 + max |b|).
-    fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        let max = |t: &Tensor| {
-            t.abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        max(&(a - b).unwrap()) / (1.0 + max(b))
-    }
+    use crate::model::test_util::{randn, rel_err};
 
     /// A batch norm over `c` channels with the given γ, β and running statistics, and its
     /// variables (`weight`, `bias`, `running_mean`, `running_var`).

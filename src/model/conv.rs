@@ -763,34 +763,7 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    fn randn(shape: &[usize]) -> Tensor {
-        Tensor::randn(0f32, 1f32, shape, &Device::Cpu).unwrap()
-    }
-
-    /// max |a − b| / (1 + max |b|).
-    fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let s = b
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        d / (1.0 + s)
-    }
+    use crate::model::test_util::{randn, rel_err};
 
     fn values(t: &Tensor) -> Vec<f64> {
         t.to_dtype(DType::F64)
