@@ -13,9 +13,9 @@ pub mod loss;
 pub mod resnet;
 pub mod sampler;
 pub mod siglip_text;
-pub mod toy_text;
 #[cfg(test)]
 mod test_util;
+pub mod toy_text;
 
 pub use config::{FramConfig, Variant};
 pub use fram::{Condition, FlowNoise, Fram, LossWeights, Losses, Observation, Targets};
