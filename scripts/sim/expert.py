@@ -15,6 +15,11 @@ through the protocol's f32 STEP.
 """
 import numpy as np
 
+try:
+    import mujoco
+except ImportError:  # pragma: no cover
+    mujoco = None
+
 TRANS_SCALE = 0.05  # m per unit action (OSC_POSE output_max)
 ROT_SCALE = 0.5  # rad per unit action
 GRIPPER_OPEN_WIDTH = 0.075  # an object narrower than this along y is grasped across its centre
@@ -109,6 +114,11 @@ def _axis_angle(R):
 DOWN = np.diag([1.0, -1.0, -1.0])
 
 
+def _rz(yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 class Expert:
     """One episode of the scripted expert. `step_fn(action) -> done` executes an action."""
 
@@ -126,6 +136,11 @@ class Expert:
         self.open_steps = int(rng.integers(8, 12))
         self.place_jitter = rng.uniform(-0.01, 0.01, size=2)
         self.lift_margin = rng.uniform(0.04, 0.07)
+        self.yaw = 0.0  # 0: fingers close along world y; pi/2: along world x
+        self.tried = []  # rim grasp sides (axis, sign) already tried
+        m = self.sim.model
+        self._robot_bodies = {b for b in range(m.nbody)
+                              if (m.body(b).name or "").startswith(("robot", "gripper", "mount"))}
 
     # ----- scene
     @property
@@ -158,32 +173,126 @@ class Expert:
         err = target - self.eef(obs)
         trans = np.clip(self.gain * err / TRANS_SCALE, -self.speed, self.speed)
         R = _quat_xyzw_to_mat(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
-        rot = np.clip(_axis_angle(DOWN @ R.T) / ROT_SCALE * 0.8, -0.5, 0.5)
+        rot = np.clip(_axis_angle(_rz(self.yaw) @ DOWN @ R.T) / ROT_SCALE * 0.8, -0.5, 0.5)
         a = np.concatenate([trans, rot, [grip]])
         return np.clip(a, -1.0, 1.0).astype(np.float32).astype(np.float64)
+
+    def _ray_down(self, x, y, z, sub):
+        """First hit of a vertical ray from (x, y, z) down, skipping the robot and non-colliding
+        geoms: ('obj' | 'other' | None, hit z)."""
+        m, d = self.sim.model, self.sim.data
+        gid = np.zeros(1, dtype=np.int32)
+        for _ in range(20):
+            dist = mujoco.mj_ray(m._model, d._data, np.array([x, y, z], dtype=np.float64),
+                                 np.array([0.0, 0.0, -1.0]), None, 1, -1, gid)
+            if dist < 0 or gid[0] < 0:
+                return None, -np.inf
+            g = int(gid[0])
+            hz = z - dist
+            b = int(m.geom_bodyid[g])
+            if b in self._robot_bodies or (m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0):
+                z = hz - 1e-4
+                continue
+            return ("obj" if b in sub else "other"), hz
+        return None, -np.inf
+
+    def _blocked(self, xy, z, axis):
+        """How far (m) obstacles other than the object rise above what the fingers (and the hand
+        above them) need, for a top-down grasp at site (xy, z) closing along world `axis`
+        (0: x, 1: y). <= 0: clear."""
+        if mujoco is None:
+            return 0.0
+        sub = _subtree(self.sim.model, self.inner.obj_body_id[self.obj])
+        u = np.zeros(2)
+        u[axis] = 1.0
+        v = np.array([-u[1], u[0]])
+        tip = z - FINGER_BELOW_SITE
+        start = z + 0.3
+        worst = -np.inf
+        pts = [(a, b, tip) for a in (-0.045, -0.03, 0.03, 0.045) for b in (-0.01, 0.01)]
+        pts += [(a, b, tip + 0.055) for a in (-0.09, -0.05, 0.0, 0.05, 0.09) for b in (-0.03, 0.03)]
+        for a, b, allowed in pts:
+            p = xy + a * u + b * v
+            kind, hz = self._ray_down(p[0], p[1], start, sub)
+            if kind == "other":
+                worst = max(worst, hz - allowed)
+        return worst
+
+    def clear_drop_xy(self, dest_xy, dest_top):
+        """Where in the destination region to lower the held object: the point (object
+        position) whose footprint (the held object's and the fingers' extent) meets the lowest
+        obstacles (a basket's handle and rim are avoided), the centre preferred on ties."""
+        if mujoco is None:
+            return dest_xy
+        try:
+            sid = self.sim.model.site_name2id(self.dest)
+            half = np.abs(self.sim.data.site_xmat[sid].reshape(3, 3) @ self.inner.object_sites_dict[self.dest].size)[:2]
+        except Exception:  # noqa: BLE001
+            return dest_xy
+        sub = _subtree(self.sim.model, self.inner.obj_body_id[self.obj])
+        lo, hi = self.obj_extent()
+        pos = self.obj_pos()[:2]
+        rel_lo, rel_hi = lo[:2] - pos, hi[:2] - pos
+        start = max(hi[2], dest_top) + 0.3
+        best = None
+        lim = np.maximum(half - 0.015, 0.0)
+        for dx in np.linspace(-lim[0], lim[0], 5):
+            for dy in np.linspace(-lim[1], lim[1], 5):
+                c = dest_xy + np.array([dx, dy])
+                worst = -np.inf
+                for fx in (0.0, 0.5, 1.0):
+                    for fy in (0.0, 0.5, 1.0):
+                        q = c + rel_lo + np.array([fx, fy]) * (rel_hi - rel_lo)
+                        kind, hz = self._ray_down(q[0], q[1], start, sub)
+                        if kind == "other":
+                            worst = max(worst, hz)
+                key = (round(worst, 2), dx * dx + dy * dy)
+                if best is None or key < best[0]:
+                    best = (key, c)
+        return best[1]
 
     def grasp_point(self, side=None):
         lo, hi = self.obj_extent()
         centre = self.obj_pos()
         width_y = hi[1] - lo[1]
+        width_x = hi[0] - lo[0]
         xy = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2])
         height = hi[2] - lo[2]
-        if width_y > GRIPPER_OPEN_WIDTH:
-            # Rim grasp: the wall on the side along y that is further from other objects.
-            r = width_y / 2 - 0.012
-            if side is None:
-                best, side = -1.0, 1.0
-                for s in (1.0, -1.0):
-                    p = xy + np.array([0.0, s * r])
-                    d = min((np.linalg.norm(p - self.sim.data.body_xpos[self.inner.obj_body_id[o]][:2])
-                             for o in self.inner.objects_dict if o not in (self.obj, self.dest)), default=1.0)
-                    if d > best:
-                        best, side = d, s
-            self.side = side
-            xy = xy + np.array([0.0, side * r])
+        if min(width_y, width_x) > GRIPPER_OPEN_WIDTH:
+            # Rim grasp: a wall of the object, the fingers closing across it. Sides along y
+            # first (the one further from other objects), then along x (the gripper turned 90°);
+            # a side where the fingers or hand would hit something else (a drawer, a cabinet,
+            # a neighbour) is skipped.
             z = hi[2] - 0.028 - self.depth
+            if side is None:
+                others = [self.sim.data.body_xpos[self.inner.obj_body_id[o]][:2]
+                          for o in self.inner.objects_dict if o not in (self.obj, self.dest)]
+                cands = []
+                for axis, w in ((1, width_y), (0, width_x)):
+                    r = w / 2 - 0.012
+                    for sg in (1.0, -1.0):
+                        p = xy.copy()
+                        p[axis] += sg * r
+                        dmin = min((np.linalg.norm(p - o) for o in others), default=1.0)
+                        cands.append(((axis, sg), p, dmin))
+                y_c = sorted(cands[:2], key=lambda c: -c[2])
+                x_c = sorted(cands[2:], key=lambda c: -c[2])
+                order = [c for c in y_c + x_c if c[0] not in self.tried]
+                if not order:
+                    order = y_c + x_c
+                scored = [(self._blocked(c[1], z, c[0][0]), i, c) for i, c in enumerate(order)]
+                clear = [t for t in scored if t[0] <= 0.0]
+                side = (clear[0] if clear else min(scored, key=lambda t: (t[0], t[1])))[2][0]
+            axis, sg = side
+            w = width_y if axis == 1 else width_x
+            self.side = side
+            xy = xy.copy()
+            xy[axis] += sg * (w / 2 - 0.012)
+            self.yaw = 0.0 if axis == 1 else np.pi / 2
             self.rim = True
         else:
+            # Fingers close across the narrower horizontal side.
+            self.yaw = 0.0 if width_y <= width_x or width_y <= GRIPPER_OPEN_WIDTH - 0.01 else np.pi / 2
             z = max(lo[2] + 0.02, min(hi[2] - 0.025, lo[2] + 0.55 * height)) - self.depth
             self.rim = False
         xy = xy + self.jitter * (0.3 if self.rim else 1.0)
@@ -230,8 +339,9 @@ class Expert:
         grasp, lo, hi, _ = self.grasp_point()
         top = hi[2]
         approach_z = max(self.eef(obs)[2], top + self.above)
-        side = None
-        for _try in range(2):
+        lifted = False
+        for _try in range(3):
+            side = self.side if self.rim else None
             phase = "approach"
             if go(lambda: np.array([grasp[0], grasp[1], approach_z]), -1.0, 0.008, 120, 0.02):
                 return actions, state["done"], phase
@@ -240,31 +350,52 @@ class Expert:
             grasp, lo, hi, _ = self.grasp_point(side)
             if go(lambda: grasp, -1.0, 0.005, 80, 0.006):
                 return actions, state["done"], phase
-            if not self.rim or self.eef(state["obs"])[2] < grasp[2] + 0.015:
+            if self.rim and self.eef(state["obs"])[2] > grasp[2] + 0.015 and _try < 2:
+                # Blocked above the rim (a wall, a drawer): back up and take another side.
+                phase = "back up"
+                self.tried.append(self.side)
+                up = self.eef(state["obs"]).copy()
+                up[2] = approach_z
+                if go(lambda: up, -1.0, 0.01, 40, 0.015):
+                    return actions, state["done"], phase
+                grasp, lo, hi, _ = self.grasp_point()
+                continue
+            phase = "close"
+            if hold(grasp, 1.0, self.close_steps):
+                return actions, state["done"], phase
+            obj_z0 = self.obj_pos()[2]
+            dest_xy, dest_top = self.dest_geometry()
+            # Carry height: the object's bottom clears the destination's top (and what it lifted from).
+            grasp_above_bottom = self.eef(state["obs"])[2] - lo[2]
+            carry_z = max(dest_top, top) + grasp_above_bottom + self.lift_margin
+            phase = "lift"
+            here = self.eef(state["obs"]).copy()
+            if go(lambda: np.array([here[0], here[1], carry_z]), 1.0, 0.01, 80, 0.015):
+                return actions, state["done"], phase
+            if self.obj_pos()[2] >= obj_z0 + 0.02:
+                lifted = True
                 break
-            # Blocked above the rim (a wall, a drawer): back up and take the other side.
-            phase = "back up"
-            up = self.eef(state["obs"]).copy()
+            if _try == 2:
+                break
+            # Not lifted (slipped, or a finger caught on a neighbour): open, back up, retry
+            # from another side.
+            phase = "regrasp"
+            here = self.eef(state["obs"]).copy()
+            if hold(here, -1.0, self.open_steps):
+                return actions, state["done"], phase
+            if self.rim:
+                self.tried.append(self.side)
+            up = here.copy()
             up[2] = approach_z
             if go(lambda: up, -1.0, 0.01, 40, 0.015):
                 return actions, state["done"], phase
-            side = -self.side
-            grasp, lo, hi, _ = self.grasp_point(side)
-        phase = "close"
-        if hold(grasp, 1.0, self.close_steps):
-            return actions, state["done"], phase
-        obj_z0 = self.obj_pos()[2]
-        dest_xy, dest_top = self.dest_geometry()
-        # Carry height: the object's bottom clears the destination's top (and what it lifted from).
-        grasp_above_bottom = self.eef(state["obs"])[2] - lo[2]
-        carry_z = max(dest_top, top) + grasp_above_bottom + self.lift_margin
-        phase = "lift"
-        here = self.eef(state["obs"]).copy()
-        if go(lambda: np.array([here[0], here[1], carry_z]), 1.0, 0.01, 80, 0.015):
-            return actions, state["done"], phase
-        if self.obj_pos()[2] < obj_z0 + 0.02:
+            grasp, lo, hi, _ = self.grasp_point()
+            top = hi[2]
+        if not lifted:
             return actions, state["done"], "lift (object not lifted)"
         phase = "carry"
+        if self.pred == "in" and self.dest in self.inner.object_sites_dict:
+            dest_xy = self.clear_drop_xy(dest_xy, dest_top)
 
         def carry_target():
             offset = self.eef(state["obs"])[:2] - self.obj_pos()[:2]
