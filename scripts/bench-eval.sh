@@ -14,7 +14,9 @@ cargo build --release --locked --bins
 rm -rf "$OUT" && mkdir -p "$OUT"
 # `init` takes the action/state statistics from the config's data: the labelled bundled sample.
 ./target/release/fram-label libero tests/fixtures/libero --out "$OUT/labels"
-data() { sed -e '/^\[data\]/,$d' -e 's/^val_episodes_per_task = .*/val_episodes_per_task = 1/' "$1"
+# (The sample has 3 demos: hold out 1. A config without [train] gets one.)
+data() { sed -e '/^\[data\]/,$d' -e '/^val_episodes_per_task/d' -e 's/^\[train\].*/&\nval_episodes_per_task = 1/' "$1"
+  grep -q '^\[train\]' "$1" || printf '[train]\nval_episodes_per_task = 1\n'
   printf '[data]\ndemos = ["tests/fixtures/libero"]\nlabels = "%s"\n' "$OUT/labels"; }
 # The paper model with a random text encoder and a random ResNet (no hub downloads).
 sed -e 's/^text = .*/text = { random_seed = 0 }/' -e '/^resnet = /d' configs/paper.toml > "$OUT/paper.tmp"
