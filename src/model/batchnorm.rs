@@ -27,6 +27,8 @@
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::conv::dims4;
+
 /// Whether [`batch_norm_train`] applies: a rank-4 `x` and the affine parameters all f32 on the
 /// CPU.
 pub fn is_supported(x: &Tensor, weight: &Tensor, bias: &Tensor) -> bool {
@@ -112,13 +114,6 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     match l.contiguous_offsets().and_then(|(a, b)| data.get(a..b)) {
         Some(d) => Ok(d),
         None => bail!("{op}: expected a contiguous in-bounds layout, got {l:?}"),
-    }
-}
-
-fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
-    match l.dims() {
-        &[a, b, c, d] => Ok((a, b, c, d)),
-        d => bail!("{op}: expected a rank-4 tensor, got shape {d:?}"),
     }
 }
 

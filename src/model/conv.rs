@@ -480,7 +480,8 @@ where
     }
 }
 
-fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
+/// The four dimensions of a rank-4 layout (shared with `model::batchnorm`'s ops).
+pub(super) fn dims4(l: &Layout, op: &str) -> Result<(usize, usize, usize, usize)> {
     match l.dims() {
         &[a, b, c, d] => Ok((a, b, c, d)),
         d => bail!("{op}: expected a rank-4 tensor, got shape {d:?}"),
