@@ -465,6 +465,31 @@ fn bench_train(
 // Report.
 // ---------------------------------------------------------------------------------------------
 
+/// Machine-speed probe, the same as the PyTorch reference's `calib_gemm`: GFLOP/s of a
+/// 1024³ f32 matmul (candle, this process's threads), median of 9 after 2 warm-ups.
+fn calib_sgemm() -> f64 {
+    let dev = Device::Cpu;
+    let (a, b) = match (
+        Tensor::randn(0f32, 1.0, (1024, 1024), &dev),
+        Tensor::randn(0f32, 1.0, (1024, 1024), &dev),
+    ) {
+        (Ok(a), Ok(b)) => (a, b),
+        _ => return f64::NAN,
+    };
+    let mut times = Vec::new();
+    for i in 0..11 {
+        let t = Instant::now();
+        if a.matmul(&b).is_err() {
+            return f64::NAN;
+        }
+        if i >= 2 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(|x, y| x.total_cmp(y));
+    2.0 * 1024f64.powi(3) / times[times.len() / 2] / 1e9
+}
+
 fn gflops(flops: f64, ms: f64) -> f64 {
     flops / (ms * 1e-3) / 1e9
 }
@@ -483,6 +508,7 @@ fn main() {
         env_of("MALLOC_MMAP_THRESHOLD_").is_some() || env_of("MALLOC_TRIM_THRESHOLD_").is_some();
     let rayon_env = env_of("RAYON_NUM_THREADS");
     let load_start = loadavg();
+    let sgemm_start = calib_sgemm();
     let wall = Instant::now();
 
     let mut lat = Vec::new();
@@ -508,6 +534,7 @@ fn main() {
         }
     }
     let load_end = loadavg();
+    let sgemm_end = calib_sgemm();
 
     let threads = candle_core::utils::get_num_threads();
     let mut r = String::new();
@@ -526,6 +553,10 @@ fn main() {
         r,
         "load average (1/5/15 min) at start {load_start}, at end {load_end}; bench wall time {:.0} s  ",
         wall.elapsed().as_secs_f64()
+    );
+    let _ = writeln!(
+        r,
+        "calibration: candle f32 1024³ matmul {sgemm_start:.1} GFLOP/s at start, {sgemm_end:.1} at end  "
     );
     let _ = writeln!(
         r,
@@ -666,6 +697,30 @@ fn main() {
     }
 
     println!("{r}");
+    // Machine-readable figures for scripts/bench-vs-torch.sh.
+    if let Ok(path) = std::env::var("FRAM_BENCH_JSON") {
+        let json = serde_json::json!({
+            "threads": threads,
+            "load_start": load_start,
+            "load_end": load_end,
+            "sgemm_gflops_start": sgemm_start,
+            "sgemm_gflops_end": sgemm_end,
+            "latency": lat.iter().map(|l| serde_json::json!({
+                "preset": l.preset, "image": l.image, "flow_steps": l.steps,
+                "encode_ms": l.encode.0, "flow_ms": l.flow.0, "chunk_ms": l.total.0,
+                "cores": l.cores,
+            })).collect::<Vec<_>>(),
+            "train": train.iter().map(|t| serde_json::json!({
+                "preset": t.preset, "image": t.image, "batch": TRAIN_BATCH,
+                "forward_ms": t.forward, "backward_ms": t.backward, "optimizer_ms": t.optim,
+                "step_ms": t.total, "cores": t.cores,
+            })).collect::<Vec<_>>(),
+        });
+        match std::fs::write(&path, json.to_string()) {
+            Ok(()) => eprintln!("figures written to {path}"),
+            Err(e) => eprintln!("could not write {path}: {e}"),
+        }
+    }
     let mut tags = Vec::new();
     if let Some(n) = &rayon_env {
         tags.push(format!("rayon{n}"));

@@ -1,11 +1,13 @@
 //! `fram-eval collect` end to end in the real LIBERO simulator (the venv of
 //! `scripts/setup-sim.sh`): one scripted-expert demo of LIBERO-Spatial task 0 at 64 px, read back
-//! with fram's LIBERO reader and labelled; the re-run skips the finished task; a task whose goal is
+//! with fram's LIBERO reader and labelled; the re-run skips the finished task, and asking for more
+//! demos resumes it; a task whose goal is
 //! not On/In fails naming the goal.
 use std::path::Path;
 use std::process::{Command, Output};
 
 use fram::data::libero::{LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
+use fram::data::libero_writer::DemoRecord;
 
 const TASK0: &str =
     "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate";
@@ -17,10 +19,19 @@ fn eval_bin() -> Command {
 }
 
 fn collect_cmd(out: &Path, suite: &str, task: usize) -> Command {
+    collect_n(out, suite, task, 1, 2)
+}
+
+/// `episodes` demos in at most `attempts` attempts.
+fn collect_n(out: &Path, suite: &str, task: usize, episodes: usize, attempts: usize) -> Command {
     let mut c = eval_bin();
     c.args(["collect", "--suite", suite, "--tasks"])
         .arg(task.to_string())
-        .args(["--episodes", "1", "--max-attempts", "2", "--render", "64"])
+        .arg("--episodes")
+        .arg(episodes.to_string())
+        .arg("--max-attempts")
+        .arg(attempts.to_string())
+        .args(["--render", "64"])
         .args(["--max-steps", "250"])
         .arg("--out")
         .arg(out);
@@ -110,6 +121,24 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
         .and_then(|m| m.modified())
         .expect("mtime");
     assert_eq!(before, after);
+
+    // Asking for more demos resumes: the first demo is kept as it was, the attempts go on
+    // after its seed, and no partial file is left.
+    let first = DemoRecord::read(&LiberoFile::open(&file).expect("open"), "demo_0").expect("demo");
+    let more = run_ok(&mut collect_n(&out, "libero_spatial", 0, 2, 4));
+    let err = String::from_utf8_lossy(&more.stderr);
+    assert!(err.contains("resuming with its 1 demos"), "{err}");
+    let f = LiberoFile::open(&file).expect("the extended file");
+    assert_eq!(f.demo_names(), ["demo_0", "demo_1"]);
+    assert_eq!(DemoRecord::read(&f, "demo_0").expect("demo_0"), first);
+    let h5 = hdf5::File::open(&file).expect("hdf5");
+    let seed1: i64 = h5
+        .group("data/demo_1")
+        .and_then(|g| g.attr("seed"))
+        .and_then(|a| a.read_scalar())
+        .expect("demo seed");
+    assert!(seed1 > seed && seed1 < 4, "seeds {seed}, {seed1}");
+    assert!(!fram::sim::collect::partial_file(&file).exists());
 }
 
 #[test]

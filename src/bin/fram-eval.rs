@@ -155,7 +155,8 @@ enum Cmd {
     /// Collect demonstrations of the scripted pick-and-place expert (seeded random resets, never
     /// the benchmark's init states) into OUT/<task>_demo.hdf5 in the LIBERO schema, images rendered
     /// at --render px, frame t = the observation before actions[t]. Re-running skips tasks whose
-    /// file already has --episodes demos.
+    /// file already has --episodes demos and resumes the others: an interrupted task's demos are
+    /// kept in OUT/<task>_demo.hdf5.partial and collection goes on at the next attempt.
     Collect {
         /// libero_spatial, libero_object, ... (tasks whose goal is one On/In predicate).
         #[arg(long, value_enum, value_name = "SUITE")]
@@ -291,7 +292,7 @@ impl Progress for Bar {
             }
             *d
         };
-        self.bar.set_message(format!(
+        let msg = format!(
             "success {ok}/{n} ({:.0} %) — last: {} task {} init {} {} in {} steps",
             100.0 * ok as f64 / n.max(1) as f64,
             r.suite,
@@ -299,7 +300,12 @@ impl Progress for Bar {
             r.init_state,
             r.outcome.as_str(),
             r.steps
-        ));
+        );
+        // Not a terminal (a log file, a CI job): the bar draws nothing, so one line per episode.
+        if self.bar.is_hidden() {
+            eprintln!("  {msg}");
+        }
+        self.bar.set_message(msg);
         self.bar.inc(1);
     }
 
@@ -659,10 +665,15 @@ impl CollectProgress for CollectBar {
             (true, Some(false)) => "expert ok, replay failed".to_owned(),
             _ => format!("kept, {} steps", a.steps),
         };
-        self.bar.set_message(format!(
+        let msg = format!(
             "expert {ok}/{n} — last: seed {} {outcome} (expert {:.1} s, render {:.1} s)",
             a.seed, a.expert_s, a.replay_s
-        ));
+        );
+        // Not a terminal (a log file, a CI job): the bar draws nothing, so one line per attempt.
+        if self.bar.is_hidden() {
+            eprintln!("  {kept} kept · {msg}");
+        }
+        self.bar.set_message(msg);
     }
 
     fn task_done(&self, r: &collect::TaskReport) {

@@ -817,6 +817,43 @@ impl LiberoFile {
         Ok(entry)
     }
 
+    /// A float-array attribute of a demo group (e.g. `init_state`), as f64; every value finite.
+    pub fn demo_f64_attr(&self, demo: &str, name: &str) -> Result<Vec<f64>, DataError> {
+        let (group, gpath) = self.demo_group(demo)?;
+        let ctx = &self.ctx;
+        let names = group.attr_names().map_err(|e| ctx.h5(&gpath, e))?;
+        if !names.iter().any(|n| n == name) {
+            return Err(ctx.missing(&gpath, "attribute", name));
+        }
+        let path = attr_path(&gpath, name);
+        let attr = group.attr(name).map_err(|e| ctx.h5(&path, e))?;
+        ensure_float(&attr, ctx, &path)?;
+        let v = attr.read_raw::<f64>().map_err(|e| ctx.h5(&path, e))?;
+        if v.iter().any(|x| !x.is_finite()) {
+            return Err(ctx.invalid(&path, "holds a value that is not finite"));
+        }
+        Ok(v)
+    }
+
+    /// All frames of `obs/<view>_rgb` in `demo` exactly as stored (`[T, H, W, 3]` row-major, in
+    /// the file's image convention, no flip), with `(T, H, W)`.
+    pub fn read_images_raw(
+        &self,
+        demo: &str,
+        view: &str,
+    ) -> Result<(Vec<u8>, (usize, usize, usize)), DataError> {
+        let img = self.image_dataset(demo, view)?;
+        let path = join(&join("data", demo), &format!("obs/{view}_rgb"));
+        let raw = img.ds.read_raw::<u8>().map_err(|e| self.ctx.h5(&path, e))?;
+        let want = img.frames * img.height * img.width * 3;
+        if raw.len() != want {
+            return Err(self
+                .ctx
+                .invalid(&path, format!("read {} bytes, expected {want}", raw.len())));
+        }
+        Ok((raw, (img.frames, img.height, img.width)))
+    }
+
     /// `(H, W)` of `obs/<view>_rgb` in `demo` (e.g. view `agentview` or `eye_in_hand`).
     pub fn image_size(&self, demo: &str, view: &str) -> Result<(usize, usize), DataError> {
         let img = self.image_dataset(demo, view)?;

@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use super::labels_file::{put_attr, put_dataset, put_str, TempH5File};
-use super::libero::{Ctx, DataError};
+use super::libero::{Ctx, DataError, LiberoFile};
 
 /// The string attributes of `data`, copied from the source file.
 pub const DATA_STR_ATTRS: [&str; 6] = [
@@ -49,6 +49,71 @@ pub struct DemoRecord {
 impl DemoRecord {
     pub fn frames(&self) -> usize {
         self.actions.len()
+    }
+
+    /// Reads demo `demo` of a file in this layout back (e.g. the demos a resumed
+    /// `fram-eval collect` keeps); the images stay in the file's convention.
+    pub fn read(file: &LiberoFile, demo: &str) -> Result<Self, DataError> {
+        let ctx = Ctx::new(file.path());
+        let path = format!("data/{demo}");
+        let rows = |name: &str, want: usize| -> Result<Vec<f64>, DataError> {
+            let (v, cols) = file.read_matrix(demo, name)?;
+            if cols != want {
+                return Err(ctx.invalid(
+                    &format!("{path}/{name}"),
+                    format!("has {cols} columns, expected {want}"),
+                ));
+            }
+            Ok(v)
+        };
+        fn fixed<const N: usize>(v: &[f64]) -> Vec<[f64; N]> {
+            v.chunks_exact(N)
+                .map(|c| std::array::from_fn(|j| c[j]))
+                .collect()
+        }
+        let actions = fixed::<7>(&rows("actions", 7)?);
+        let robot = fixed::<9>(&rows("robot_states", 9)?);
+        let (states, state_dim) = file.read_states(demo)?;
+        let mut images = Vec::new();
+        for view in ["agentview", "eye_in_hand"] {
+            let (raw, (t, h, w)) = file.read_images_raw(demo, view)?;
+            if h != w || t != actions.len() {
+                return Err(ctx.invalid(
+                    &format!("{path}/obs/{view}_rgb"),
+                    format!(
+                        "is [{t}, {h}, {w}, 3], expected square frames, one per action ({})",
+                        actions.len()
+                    ),
+                ));
+            }
+            images.push((raw, h));
+        }
+        let (eye_in_hand, s_eye) = images.pop().unwrap_or_default();
+        let (agentview, image_size) = images.pop().unwrap_or_default();
+        if s_eye != image_size {
+            return Err(ctx.invalid(
+                &path,
+                format!("agentview is {image_size} px but eye_in_hand {s_eye} px"),
+            ));
+        }
+        let d = Self {
+            name: demo.to_string(),
+            model_file: file.demo_str_attr(demo, "model_file")?,
+            init_state: file.demo_f64_attr(demo, "init_state")?,
+            ee_quat: robot.iter().map(|r| [r[5], r[6], r[7], r[8]]).collect(),
+            actions,
+            states,
+            state_dim,
+            gripper_states: fixed::<2>(&rows("obs/gripper_states", 2)?),
+            joint_states: fixed::<7>(&rows("obs/joint_states", 7)?),
+            ee_pos: fixed::<3>(&rows("obs/ee_pos", 3)?),
+            ee_ori: fixed::<3>(&rows("obs/ee_ori", 3)?),
+            agentview,
+            eye_in_hand,
+            image_size,
+        };
+        d.check(&ctx)?;
+        Ok(d)
     }
 
     fn check(&self, ctx: &Ctx) -> Result<(), DataError> {
@@ -301,6 +366,25 @@ mod tests {
         );
         let files: Vec<_> = std::fs::read_dir(dir.path()).expect("dir").collect();
         assert_eq!(files.len(), 1, "no temporary file left");
+    }
+
+    #[test]
+    fn a_written_demo_reads_back_as_the_same_record() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("d.hdf5");
+        let mut d = demo("demo_0", 4, 6);
+        d.ee_quat = (0..4).map(|i| [0.1 * i as f64, 0.2, 0.3, 0.9]).collect();
+        d.gripper_states = (0..4).map(|i| [0.01 * i as f64, -0.02]).collect();
+        d.joint_states = (0..4).map(|i| [i as f64; 7]).collect();
+        d.ee_ori = (0..4).map(|i| [3.0, 0.1 * i as f64, 0.0]).collect();
+        d.init_state = vec![0.25, -1.5, 3.0];
+        let mut w = LiberoWriter::create(&path, &attrs()).expect("create");
+        w.write_demo(&d).expect("demo");
+        w.finish().expect("finish");
+        let f = LiberoFile::open(&path).expect("open");
+        assert_eq!(DemoRecord::read(&f, "demo_0").expect("read"), d);
+        let err = DemoRecord::read(&f, "demo_7").expect_err("no such demo");
+        assert!(err.to_string().contains("demo_7"), "{err}");
     }
 
     #[test]

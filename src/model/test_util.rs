@@ -1,9 +1,40 @@
 //! Helpers shared by the model's unit tests (custom kernels against candle's own ops).
 use candle_core::{Device, Tensor};
 
-/// A standard-normal f32 tensor on the CPU.
+thread_local! {
+    /// Calls of [`randn`] so far on this thread (libtest runs each test on its own thread).
+    static DRAWS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// A standard-normal f32 tensor on the CPU, reproducible: the n-th call of a test draws the
+/// same values on every run (splitmix64 + Box–Muller, seeded by n), so a tolerance that fails
+/// fails every time instead of once in a while.
 pub fn randn(shape: &[usize]) -> Tensor {
-    Tensor::randn(0f32, 1f32, shape, &Device::Cpu).unwrap()
+    let n = DRAWS.with(|d| {
+        let n = d.get();
+        d.set(n + 1);
+        n
+    });
+    let mut state = 0x9E37_79B9_7F4A_7C15u64.wrapping_mul(n + 1);
+    let mut next = || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        // 53 random bits in (0, 1].
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64 + f64::EPSILON
+    };
+    let len: usize = shape.iter().product();
+    let mut v = Vec::with_capacity(len);
+    while v.len() < len {
+        let (u1, u2) = (next(), next());
+        let r = (-2.0 * u1.min(1.0).ln()).sqrt();
+        let t = std::f64::consts::TAU * u2;
+        v.push((r * t.cos()) as f32);
+        v.push((r * t.sin()) as f32);
+    }
+    v.truncate(len);
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
 /// max |t| of an f32 tensor.

@@ -12,7 +12,10 @@
 //! "before_action"`). Demos are kept in attempt order (the same file for any `--workers`).
 //!
 //! Files: `OUT/<task_name>_demo.hdf5`, built under a hidden staging name and renamed when the task
-//! is complete; a task whose file exists with at least `--episodes` demos is skipped.
+//! is complete; a task whose file exists with at least `--episodes` demos is skipped. Resume: an
+//! interrupted or failed task keeps its demos in `OUT/<task_name>_demo.hdf5.partial`; the next
+//! run (same `--seed` and `--render`) copies them and goes on at the next attempt, and a finished
+//! file with fewer than `--episodes` demos is extended the same way.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -292,7 +295,7 @@ pub fn collect(
                 continue;
             }
             progress.warn(&format!(
-                "{} has {n} demos, fewer than --episodes {}: collecting the task again (the file is replaced when done)",
+                "{} has {n} demos, fewer than --episodes {}: collecting more (the file is replaced when done)",
                 file.display(),
                 opts.episodes
             ));
@@ -410,9 +413,6 @@ fn collect_task(
             source,
         })?;
     }
-    let next = AtomicUsize::new(0);
-    let done = AtomicBool::new(false);
-    let workers = opts.workers.clamp(1, max_attempts);
     let mut report = TaskReport {
         task_id,
         task_name: name.to_owned(),
@@ -428,6 +428,32 @@ fn collect_task(
     };
     let mut writer: Option<LiberoWriter> = None;
     let mut seeds: Vec<u64> = Vec::new();
+    // Resume: the demos of an interrupted run (the `.partial` file) or of a finished file with
+    // fewer demos than asked are kept, and the attempts go on where they stopped.
+    let partial = partial_file(file);
+    for source in [&partial, &file.to_path_buf()] {
+        if !source.exists() {
+            continue;
+        }
+        let resumed = resume_from(source, opts, &staging)?;
+        report.attempts = resumed.attempts;
+        report.expert_successes = resumed.expert_successes;
+        report.replay_failures = resumed.replay_failures;
+        report.demos = resumed.seeds.len();
+        seeds = resumed.seeds;
+        writer = Some(resumed.writer);
+        progress.warn(&format!(
+            "{}: resuming with its {} demos at attempt {} (seed {})",
+            source.display(),
+            report.demos,
+            report.attempts,
+            opts.seed.wrapping_add(report.attempts as u64) & 0xffff_ffff
+        ));
+        break;
+    }
+    let next = AtomicUsize::new(report.attempts);
+    let done = AtomicBool::new(report.demos >= opts.episodes);
+    let workers = opts.workers.clamp(1, max_attempts);
     let result = std::thread::scope(|scope| -> Result<(), CollectError> {
         let (tx, rx) = mpsc::channel::<(usize, AttemptResult)>();
         for id in 0..workers {
@@ -489,7 +515,7 @@ fn collect_task(
         drop(tx);
         // Results in attempt order.
         let mut pending: BTreeMap<usize, AttemptResult> = BTreeMap::new();
-        let mut next_to_take = 0usize;
+        let mut next_to_take = report.attempts;
         let mut first_err: Option<CollectError> = None;
         for (a, r) in rx {
             pending.insert(a, r);
@@ -544,37 +570,69 @@ fn collect_task(
             None => Ok(()),
         }
     });
-    result?;
     report.seconds = t0.elapsed().as_secs_f64();
-    if stop.load(Ordering::Relaxed) && report.demos < opts.episodes {
-        // Interrupted: nothing is kept (the temporary file is removed with the writer).
+    let unfinished = match result {
+        Err(e) => Some(e),
+        Ok(()) if stop.load(Ordering::Relaxed) && report.demos < opts.episodes => {
+            Some(CollectError::Invalid(format!(
+                "interrupted: task {task_id} ({name}) left unfinished"
+            )))
+        }
+        Ok(()) => None,
+    };
+    let info = |complete: bool| {
+        json!({
+            "generator": format!("fram-eval collect {}", env!("CARGO_PKG_VERSION")),
+            "expert": "scripts/sim/expert.py (scripted pick-and-place, privileged object poses)",
+            "suite": opts.suite,
+            "task_id": task_id,
+            "task_name": name,
+            "starts": "seeded random resets (env.seed(seed); env.reset(); settle); never the benchmark's init states",
+            "seed": opts.seed,
+            "seeds": seeds,
+            "attempts": report.attempts,
+            "expert_successes": report.expert_successes,
+            "replay_failures": report.replay_failures,
+            "max_steps": opts.max_steps,
+            "render": opts.render,
+            "complete": complete,
+        })
+    };
+    if let Some(e) = unfinished {
+        // Interrupted or failed: the demos so far are kept in the `.partial` file, which the
+        // next run of the same command resumes from.
+        let Some(w) = writer.filter(|_| report.demos > 0) else {
+            return Err(e);
+        };
+        let staged = w.finish()?;
+        annotate(&staged, &info(false), &seeds)?;
+        std::fs::rename(&staged, &partial).map_err(|source| CollectError::Io {
+            path: partial.display().to_string(),
+            action: "keeping the demos collected so far",
+            source,
+        })?;
         return Err(CollectError::Invalid(format!(
-            "interrupted: task {task_id} ({name}) left unfinished"
+            "{e}; its {} demos are kept in {} and the same command resumes from them",
+            report.demos,
+            partial.display()
         )));
     }
     match writer {
         Some(w) => {
             let staged = w.finish()?;
-            let info = json!({
-                "generator": format!("fram-eval collect {}", env!("CARGO_PKG_VERSION")),
-                "expert": "scripts/sim/expert.py (scripted pick-and-place, privileged object poses)",
-                "suite": opts.suite,
-                "task_id": task_id,
-                "task_name": name,
-                "starts": "seeded random resets (env.seed(seed); env.reset(); settle); never the benchmark's init states",
-                "seeds": seeds,
-                "attempts": report.attempts,
-                "expert_successes": report.expert_successes,
-                "replay_failures": report.replay_failures,
-                "max_steps": opts.max_steps,
-                "render": opts.render,
-            });
-            annotate(&staged, &info, &seeds)?;
+            annotate(&staged, &info(true), &seeds)?;
             std::fs::rename(&staged, file).map_err(|source| CollectError::Io {
                 path: file.display().to_string(),
                 action: "renaming the finished file into place",
                 source,
             })?;
+            if partial.exists() {
+                std::fs::remove_file(&partial).map_err(|source| CollectError::Io {
+                    path: partial.display().to_string(),
+                    action: "removing the resumed partial file (its demos are in the task file)",
+                    source,
+                })?;
+            }
         }
         None => progress.warn(&format!(
             "task {task_id} ({name}): no successful demo in {} attempts; no file written",
@@ -582,6 +640,88 @@ fn collect_task(
         )),
     }
     Ok(report)
+}
+
+/// Where an interrupted task's demos are kept: `OUT/<task_name>_demo.hdf5.partial` (not a
+/// `.hdf5` name, so `fram-label` and `fram-train` never mistake it for a finished file).
+pub fn partial_file(task_file: &Path) -> PathBuf {
+    let mut s = task_file.as_os_str().to_owned();
+    s.push(".partial");
+    PathBuf::from(s)
+}
+
+/// A task file (or partial file) to go on from.
+struct Resumed {
+    writer: LiberoWriter,
+    seeds: Vec<u64>,
+    attempts: usize,
+    expert_successes: usize,
+    replay_failures: usize,
+}
+
+/// Opens a file an earlier `collect` wrote, checks that it was made with the same `--seed` and
+/// `--render`, and copies its demos into a new staging writer.
+fn resume_from(
+    path: &Path,
+    opts: &CollectOptions,
+    staging: &Path,
+) -> Result<Resumed, CollectError> {
+    let f = LiberoFile::open(path)?;
+    let shown = path.display();
+    let info: Value = f
+        .data_str_attr("collect")
+        .ok()
+        .and_then(|s| serde_json::from_str(&s).ok())
+        .ok_or_else(|| {
+            CollectError::Invalid(format!(
+                "{shown} has no data@collect record (not written by fram-eval collect): move it \
+                 away or choose another --out"
+            ))
+        })?;
+    let num = |k: &str| info.get(k).and_then(Value::as_u64);
+    if let Some(s) = num("seed").filter(|s| *s != opts.seed) {
+        return Err(CollectError::Invalid(format!(
+            "{shown} was collected with --seed {s}; resume it with --seed {s} or move it away"
+        )));
+    }
+    let seeds: Vec<u64> = info
+        .get("seeds")
+        .and_then(Value::as_array)
+        .map(|a| a.iter().filter_map(Value::as_u64).collect())
+        .unwrap_or_default();
+    let names = f.demo_names();
+    let attempts = num("attempts").map(|a| a as usize);
+    let (Some(attempts), true) = (attempts, seeds.len() == names.len()) else {
+        return Err(CollectError::Invalid(format!(
+            "{shown}: data@collect lists {} seeds and no attempt count for {} demos; move the \
+             file away to collect the task afresh",
+            seeds.len(),
+            names.len()
+        )));
+    };
+    let mut attrs = Vec::new();
+    for k in DATA_STR_ATTRS {
+        attrs.push((k.to_string(), f.data_str_attr(k)?));
+    }
+    let mut writer = new_writer(staging, attrs)?;
+    for (i, demo) in names.iter().enumerate() {
+        let mut d = DemoRecord::read(&f, demo)?;
+        if d.image_size != opts.render {
+            return Err(CollectError::Invalid(format!(
+                "{shown} holds {} px images; resume it with --render {} or move it away",
+                d.image_size, d.image_size
+            )));
+        }
+        d.name = format!("demo_{i}");
+        writer.write_demo(&d)?;
+    }
+    Ok(Resumed {
+        writer,
+        seeds,
+        attempts,
+        expert_successes: num("expert_successes").unwrap_or(0) as usize,
+        replay_failures: num("replay_failures").unwrap_or(0) as usize,
+    })
 }
 
 fn new_writer(staging: &Path, attrs: Vec<(String, String)>) -> Result<LiberoWriter, CollectError> {
