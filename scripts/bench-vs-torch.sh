@@ -9,7 +9,8 @@
 # only ratios from one run mean anything.
 # Usage: bash scripts/bench-vs-torch.sh
 # Environment: FRAM_TORCH_REF (the reference, default ../shared/tools/torch_fram_ref.py),
-#   FRAM_TORCH_VENV (.venv-torch), FRAM_BENCH_THREADS (all cores), FRAM_TORCH_PYTHON (python3.11).
+#   FRAM_TORCH_VENV (.venv-torch), FRAM_BENCH_THREADS (all cores), FRAM_TORCH_PYTHON (python3.11),
+#   FRAM_BENCH_REPORT_ONLY=1 (rewrite vs-torch.md from the raw outputs of the last run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REF="${FRAM_TORCH_REF:-../shared/tools/torch_fram_ref.py}"
@@ -25,24 +26,26 @@ if ! "$VENV/bin/python" -c "import torch, numpy" 2>/dev/null; then
   "$VENV/bin/pip" install --progress-bar off torch numpy
 fi
 mkdir -p "$OUT"
-echo "bench-vs-torch: building the benchmark"
-cargo bench --locked --bench model --no-run
-echo "bench-vs-torch: fram (candle), $THREADS threads"
-RAYON_NUM_THREADS="$THREADS" FRAM_BENCH_JSON="$OUT/vs-torch.fram.json" \
-  cargo bench --locked --bench model -- paper/latency paper/train224 tiny/train64 > "$OUT/vs-torch.fram.md"
-echo "bench-vs-torch: PyTorch, $THREADS threads"
-"$VENV/bin/python" "$REF" --bench --threads "$THREADS" --no-train-bf16 > "$OUT/vs-torch.torch.txt"
+if [ "${FRAM_BENCH_REPORT_ONLY:-0}" != 1 ]; then
+  echo "bench-vs-torch: building the benchmark"
+  cargo bench --locked --bench model --no-run
+  echo "bench-vs-torch: fram (candle), $THREADS threads"
+  RAYON_NUM_THREADS="$THREADS" FRAM_BENCH_JSON="$OUT/vs-torch.fram.json" \
+    cargo bench --locked --bench model -- paper/latency paper/train224 tiny/train64 > "$OUT/vs-torch.fram.md"
+  echo "bench-vs-torch: PyTorch, $THREADS threads"
+  "$VENV/bin/python" "$REF" --bench --threads "$THREADS" --no-train-bf16 > "$OUT/vs-torch.torch.txt"
+fi
 python3 - "$OUT" "$THREADS" <<'PY'
 import json, re, sys, platform
 out, threads = sys.argv[1], sys.argv[2]
 fram = json.load(open(f"{out}/vs-torch.fram.json"))
 torch = {}
 for line in open(f"{out}/vs-torch.torch.txt"):
-    m = re.match(r"^([\w.]+): ([-\d.eE+]+)", line.strip())
-    if m:
+    m = re.match(r"^([\w.]+): ([-\d.eE+]+)(\s|$)", line.strip())
+    if m and not line.startswith("torch_version"):
         torch[m.group(1)] = float(m.group(2))
     elif line.startswith("# loadavg"):
-        torch["loadavg"] = line.split(":", 1)[1].strip()
+        torch["loadavg"] = " ".join(line.split(":", 1)[1].split()[:3])
     elif line.startswith("torch_version"):
         torch["version"] = line.split(":", 1)[1].strip()
 lat = {(l["preset"], l["image"]): l for l in fram["latency"]}

@@ -34,4 +34,4 @@ echo
 echo "What the success rate means: a few minutes of CPU training of the tiny model on 3 demos is a"
 echo "smoke run of the whole pipeline; it is not expected to succeed (0 % is the normal result)."
 echo "For a policy that learns a task on this CPU, run bash scripts/experiments/cpu-libero-spatial.sh"
-echo "(about 3 h on 2 cores; its figures are in README.md, section 'A policy that learns')."
+echo "(1 h 40 min on 2 cores: FRAM succeeds in 25 of 50 episodes of LIBERO-Spatial task 0; see README.md, section 'A policy that learns')."

@@ -506,6 +506,15 @@ impl fmt::Debug for LiberoFile {
     }
 }
 
+/// A whole image dataset as stored, `[frames, height, width, 3]` row-major.
+#[derive(Debug, Clone)]
+pub struct RawImages {
+    pub data: Vec<u8>,
+    pub frames: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
 impl LiberoFile {
     /// Opens `path` read-only and checks that it has a `data` group; lists its `demo_*` groups.
     pub fn open(path: &Path) -> Result<Self, DataError> {
@@ -836,12 +845,8 @@ impl LiberoFile {
     }
 
     /// All frames of `obs/<view>_rgb` in `demo` exactly as stored (`[T, H, W, 3]` row-major, in
-    /// the file's image convention, no flip), with `(T, H, W)`.
-    pub fn read_images_raw(
-        &self,
-        demo: &str,
-        view: &str,
-    ) -> Result<(Vec<u8>, (usize, usize, usize)), DataError> {
+    /// the file's image convention, no flip).
+    pub fn read_images_raw(&self, demo: &str, view: &str) -> Result<RawImages, DataError> {
         let img = self.image_dataset(demo, view)?;
         let path = join(&join("data", demo), &format!("obs/{view}_rgb"));
         let raw = img.ds.read_raw::<u8>().map_err(|e| self.ctx.h5(&path, e))?;
@@ -851,7 +856,12 @@ impl LiberoFile {
                 .ctx
                 .invalid(&path, format!("read {} bytes, expected {want}", raw.len())));
         }
-        Ok((raw, (img.frames, img.height, img.width)))
+        Ok(RawImages {
+            data: raw,
+            frames: img.frames,
+            height: img.height,
+            width: img.width,
+        })
     }
 
     /// `(H, W)` of `obs/<view>_rgb` in `demo` (e.g. view `agentview` or `eye_in_hand`).

@@ -76,7 +76,8 @@ impl DemoRecord {
         let (states, state_dim) = file.read_states(demo)?;
         let mut images = Vec::new();
         for view in ["agentview", "eye_in_hand"] {
-            let (raw, (t, h, w)) = file.read_images_raw(demo, view)?;
+            let img = file.read_images_raw(demo, view)?;
+            let (raw, t, h, w) = (img.data, img.frames, img.height, img.width);
             if h != w || t != actions.len() {
                 return Err(ctx.invalid(
                     &format!("{path}/obs/{view}_rgb"),
