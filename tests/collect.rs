@@ -1,7 +1,7 @@
 //! `fram-eval collect` end to end in the real LIBERO simulator (the venv of
 //! `scripts/setup-sim.sh`): one scripted-expert demo of LIBERO-Spatial task 0 at 64 px, read back
 //! with fram's LIBERO reader and labelled; the re-run skips the finished task, and asking for more
-//! demos resumes it; a task whose goal is
+//! demos resumes it; a task the expert keeps failing is given up after 10 attempts; a task whose goal is
 //! not On/In fails naming the goal.
 use std::path::Path;
 use std::process::{Command, Output};
@@ -22,8 +22,19 @@ fn collect_cmd(out: &Path, suite: &str, task: usize) -> Command {
     collect_n(out, suite, task, 1, 2)
 }
 
-/// `episodes` demos in at most `attempts` attempts.
+/// `episodes` demos in at most `attempts` attempts of at most 250 steps.
 fn collect_n(out: &Path, suite: &str, task: usize, episodes: usize, attempts: usize) -> Command {
+    collect_steps(out, suite, task, episodes, attempts, 250)
+}
+
+fn collect_steps(
+    out: &Path,
+    suite: &str,
+    task: usize,
+    episodes: usize,
+    attempts: usize,
+    max_steps: usize,
+) -> Command {
     let mut c = eval_bin();
     c.args(["collect", "--suite", suite, "--tasks"])
         .arg(task.to_string())
@@ -32,7 +43,8 @@ fn collect_n(out: &Path, suite: &str, task: usize, episodes: usize, attempts: us
         .arg("--max-attempts")
         .arg(attempts.to_string())
         .args(["--render", "64"])
-        .args(["--max-steps", "250"])
+        .arg("--max-steps")
+        .arg(max_steps.to_string())
         .arg("--out")
         .arg(out);
     c
@@ -139,6 +151,21 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
         .expect("demo seed");
     assert!(seed1 > seed && seed1 < 4, "seeds {seed}, {seed1}");
     assert!(!fram::sim::collect::partial_file(&file).exists());
+}
+
+#[test]
+fn a_task_the_expert_keeps_failing_is_given_up_after_ten_attempts() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    // 25 steps are far too few to reach the bowl: every attempt fails, quickly.
+    let o = collect_steps(tmp.path(), "libero_spatial", 0, 5, 15, 25)
+        .output()
+        .expect("run fram-eval");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("failed its first 10 attempts"), "{err}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains(" 0/10 "), "{stdout}");
+    assert!(!tmp.path().join(format!("{TASK0}_demo.hdf5")).exists());
 }
 
 #[test]

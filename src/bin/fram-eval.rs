@@ -176,7 +176,8 @@ enum Cmd {
         /// Seed of the first attempt (attempt a resets with seed + a).
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Attempts per task (default 3 × --episodes).
+        /// Attempts per task (default 3 × --episodes); a task whose first 10 attempts all fail is
+        /// given up.
         #[arg(long)]
         max_attempts: Option<usize>,
         /// Step limit of one expert episode.

@@ -15,7 +15,8 @@
 //! is complete; a task whose file exists with at least `--episodes` demos is skipped. Resume: an
 //! interrupted or failed task keeps its demos in `OUT/<task_name>_demo.hdf5.partial`; the next
 //! run (same `--seed` and `--render`) copies them and goes on at the next attempt, and a finished
-//! file with fewer than `--episodes` demos is extended the same way.
+//! file with fewer than `--episodes` demos is extended the same way. A task whose first
+//! [`GIVE_UP_AFTER`] attempts all fail is given up (no file).
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -558,7 +559,7 @@ fn collect_task(
                             seeds.push(att.seed);
                         }
                         progress.attempt(&att, report.demos);
-                        if report.demos >= opts.episodes {
+                        if report.demos >= opts.episodes || gives_up(&report) {
                             done.store(true, Ordering::Relaxed);
                         }
                     }
@@ -634,12 +635,26 @@ fn collect_task(
                 })?;
             }
         }
+        None if gives_up(&report) => progress.warn(&format!(
+            "task {task_id} ({name}): the expert failed its first {} attempts, so it gave up on \
+             the task (no file written); `scripts/sim/expert_sweep.py` shows which tasks it can do",
+            report.attempts
+        )),
         None => progress.warn(&format!(
             "task {task_id} ({name}): no successful demo in {} attempts; no file written",
             report.attempts
         )),
     }
     Ok(report)
+}
+
+/// Attempts without a single success after which a task is given up: the expert cannot do it
+/// (a few seconds each, instead of all of `--max-attempts`).
+pub const GIVE_UP_AFTER: usize = 10;
+
+/// No success at all in the first [`GIVE_UP_AFTER`] attempts.
+fn gives_up(r: &TaskReport) -> bool {
+    r.expert_successes == 0 && r.attempts >= GIVE_UP_AFTER
 }
 
 /// Where an interrupted task's demos are kept: `OUT/<task_name>_demo.hdf5.partial` (not a
