@@ -50,6 +50,15 @@ fn collect_steps(
     c
 }
 
+/// The `seed` attribute `collect` gives each demo.
+fn demo_seed(file: &Path, demo: &str) -> i64 {
+    hdf5::File::open(file)
+        .and_then(|h5| h5.group(&format!("data/{demo}")))
+        .and_then(|g| g.attr("seed"))
+        .and_then(|a| a.read_scalar())
+        .expect("demo seed")
+}
+
 fn run_ok(c: &mut Command) -> Output {
     let out = c.output().expect("run fram-eval");
     if !out.status.success() {
@@ -104,14 +113,8 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
         .ends_with(&format!("{TASK0}.bddl")));
     let (states, sdim) = f.read_states("demo_0").expect("states");
     assert_eq!(states.len(), sdim * p.frames());
-    let h5 = hdf5::File::open(&file).expect("hdf5");
-    let seed: i64 = h5
-        .group("data/demo_0")
-        .and_then(|g| g.attr("seed"))
-        .and_then(|a| a.read_scalar())
-        .expect("demo seed");
+    let seed = demo_seed(&file, "demo_0");
     assert!((0..2).contains(&seed), "{seed}");
-    drop(h5);
     // Nothing but the finished file (and the worker logs) is left.
     let names: Vec<String> = std::fs::read_dir(&out)
         .expect("dir")
@@ -143,12 +146,7 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
     let f = LiberoFile::open(&file).expect("the extended file");
     assert_eq!(f.demo_names(), ["demo_0", "demo_1"]);
     assert_eq!(DemoRecord::read(&f, "demo_0").expect("demo_0"), first);
-    let h5 = hdf5::File::open(&file).expect("hdf5");
-    let seed1: i64 = h5
-        .group("data/demo_1")
-        .and_then(|g| g.attr("seed"))
-        .and_then(|a| a.read_scalar())
-        .expect("demo seed");
+    let seed1 = demo_seed(&file, "demo_1");
     assert!(seed1 > seed && seed1 < 4, "seeds {seed}, {seed1}");
     assert!(!fram::sim::collect::partial_file(&file).exists());
 }

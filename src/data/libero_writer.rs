@@ -74,10 +74,9 @@ impl DemoRecord {
         let actions = fixed::<7>(&rows("actions", 7)?);
         let robot = fixed::<9>(&rows("robot_states", 9)?);
         let (states, state_dim) = file.read_states(demo)?;
-        let mut images = Vec::new();
-        for view in ["agentview", "eye_in_hand"] {
+        let image = |view: &str| -> Result<(Vec<u8>, usize), DataError> {
             let img = file.read_images_raw(demo, view)?;
-            let (raw, t, h, w) = (img.data, img.frames, img.height, img.width);
+            let (t, h, w) = (img.frames, img.height, img.width);
             if h != w || t != actions.len() {
                 return Err(ctx.invalid(
                     &format!("{path}/obs/{view}_rgb"),
@@ -87,10 +86,10 @@ impl DemoRecord {
                     ),
                 ));
             }
-            images.push((raw, h));
-        }
-        let (eye_in_hand, s_eye) = images.pop().unwrap_or_default();
-        let (agentview, image_size) = images.pop().unwrap_or_default();
+            Ok((img.data, h))
+        };
+        let (agentview, image_size) = image("agentview")?;
+        let (eye_in_hand, s_eye) = image("eye_in_hand")?;
         if s_eye != image_size {
             return Err(ctx.invalid(
                 &path,

@@ -451,6 +451,7 @@ pub fn load_text_encoder(source: &WeightSource, device: &Device) -> Result<TextE
 mod tests {
     use super::*;
     use crate::model::siglip_text::tests::{tiny, tiny_model};
+    use crate::model::test_util::max_abs;
     use candle_core::Tensor;
     use std::collections::HashMap;
 
@@ -585,16 +586,7 @@ mod tests {
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+        max_abs(&(a - b).unwrap())
     }
 
     #[test]

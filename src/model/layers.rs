@@ -381,6 +381,7 @@ pub fn timestep_embedding(tau: &Tensor, dim: usize, device: &Device) -> Result<T
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_util::max_abs;
     use candle_nn::VarMap;
 
     fn lcg_vec(seed: u64, n: usize, lo: f64, hi: f64) -> Vec<f64> {
@@ -685,15 +686,7 @@ mod tests {
                 let g = grads
                     .get(var.as_tensor())
                     .unwrap_or_else(|| panic!("{name}: no gradient"));
-                let gmax = g
-                    .abs()
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .max(0)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let gmax = max_abs(g);
                 assert!(gmax.is_finite(), "{name}: non-finite gradient");
                 assert!(gmax > 1e-6, "{name}: zero gradient");
             }

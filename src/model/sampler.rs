@@ -187,6 +187,7 @@ pub fn neighbourhood_mean(features: &Tensor, points: &Tensor, radius: usize) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_util::max_abs;
     use candle_core::{Device, Var};
 
     /// The 1×1×3×4 test map (non-linear, so a wrong corner pairing changes the value).
@@ -274,16 +275,7 @@ mod tests {
             .unwrap()
             .contiguous()
             .unwrap();
-        let diff = (out - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs(&(out - want).unwrap());
         assert!(diff < 1e-6, "max diff {diff}");
     }
 
@@ -431,16 +423,7 @@ mod tests {
             }
         }
         let want = (acc / 9.0).unwrap();
-        let diff = (got - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs(&(got - want).unwrap());
         assert!(diff < 1e-5, "max diff {diff}");
         // And it is not just the centre sample.
         let centre = bilinear_sample(&f, &p).unwrap();

@@ -242,11 +242,7 @@ pub fn collect(
             opts.episodes
         )));
     }
-    std::fs::create_dir_all(&opts.out).map_err(|source| CollectError::Io {
-        path: opts.out.display().to_string(),
-        action: "creating the output directory",
-        source,
-    })?;
+    std::fs::create_dir_all(&opts.out).map_err(io(&opts.out, "creating the output directory"))?;
     // The worker that lists the tasks goes on to collect the first one (saves a start-up).
     let mut lister = Worker::spawn(setup, 0)?;
     let tasks = lister.list_tasks(&[opts.suite.as_str()])?;
@@ -408,11 +404,7 @@ fn collect_task(
     let t0 = Instant::now();
     let staging = opts.out.join(format!(".{name}_demo.hdf5.collecting"));
     if staging.exists() {
-        std::fs::remove_file(&staging).map_err(|source| CollectError::Io {
-            path: staging.display().to_string(),
-            action: "removing a stale staging file",
-            source,
-        })?;
+        std::fs::remove_file(&staging).map_err(io(&staging, "removing a stale staging file"))?;
     }
     let mut report = TaskReport {
         task_id,
@@ -432,10 +424,7 @@ fn collect_task(
     // Resume: the demos of an interrupted run (the `.partial` file) or of a finished file with
     // fewer demos than asked are kept, and the attempts go on where they stopped.
     let partial = partial_file(file);
-    for source in [&partial, &file.to_path_buf()] {
-        if !source.exists() {
-            continue;
-        }
+    if let Some(source) = [partial.as_path(), file].into_iter().find(|p| p.exists()) {
         let resumed = resume_from(source, opts, &staging)?;
         report.attempts = resumed.attempts;
         report.expert_successes = resumed.expert_successes;
@@ -450,7 +439,6 @@ fn collect_task(
             report.attempts,
             opts.seed.wrapping_add(report.attempts as u64) & 0xffff_ffff
         ));
-        break;
     }
     let next = AtomicUsize::new(report.attempts);
     let done = AtomicBool::new(report.demos >= opts.episodes);
@@ -607,11 +595,8 @@ fn collect_task(
         };
         let staged = w.finish()?;
         annotate(&staged, &info(false), &seeds)?;
-        std::fs::rename(&staged, &partial).map_err(|source| CollectError::Io {
-            path: partial.display().to_string(),
-            action: "keeping the demos collected so far",
-            source,
-        })?;
+        std::fs::rename(&staged, &partial)
+            .map_err(io(&partial, "keeping the demos collected so far"))?;
         return Err(CollectError::Invalid(format!(
             "{e}; its {} demos are kept in {} and the same command resumes from them",
             report.demos,
@@ -622,17 +607,13 @@ fn collect_task(
         Some(w) => {
             let staged = w.finish()?;
             annotate(&staged, &info(true), &seeds)?;
-            std::fs::rename(&staged, file).map_err(|source| CollectError::Io {
-                path: file.display().to_string(),
-                action: "renaming the finished file into place",
-                source,
-            })?;
+            std::fs::rename(&staged, file)
+                .map_err(io(file, "renaming the finished file into place"))?;
             if partial.exists() {
-                std::fs::remove_file(&partial).map_err(|source| CollectError::Io {
-                    path: partial.display().to_string(),
-                    action: "removing the resumed partial file (its demos are in the task file)",
-                    source,
-                })?;
+                std::fs::remove_file(&partial).map_err(io(
+                    &partial,
+                    "removing the resumed partial file (its demos are in the task file)",
+                ))?;
             }
         }
         None if gives_up(&report) => progress.warn(&format!(
@@ -646,6 +627,18 @@ fn collect_task(
         )),
     }
     Ok(report)
+}
+
+/// Maps an I/O error on `path` to [`CollectError::Io`], saying what was being done.
+fn io<'a>(
+    path: &'a Path,
+    action: &'static str,
+) -> impl FnOnce(std::io::Error) -> CollectError + 'a {
+    move |source| CollectError::Io {
+        path: path.display().to_string(),
+        action,
+        source,
+    }
 }
 
 /// Attempts without a single success after which a task is given up: the expert cannot do it
@@ -770,11 +763,7 @@ fn annotate(path: &Path, info: &Value, seeds: &[u64]) -> Result<(), CollectError
     // The data must be on disk before the rename makes the file visible.
     std::fs::File::open(path)
         .and_then(|h| h.sync_all())
-        .map_err(|source| CollectError::Io {
-            path: path.display().to_string(),
-            action: "syncing",
-            source,
-        })?;
+        .map_err(io(path, "syncing"))?;
     Ok(())
 }
 
