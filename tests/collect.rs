@@ -1,8 +1,8 @@
 //! `fram-eval collect` end to end in the real LIBERO simulator (the venv of
 //! `scripts/setup-sim.sh`): one scripted-expert demo of LIBERO-Spatial task 0 at 64 px, read back
 //! with fram's LIBERO reader and labelled; the re-run skips the finished task, and asking for more
-//! demos resumes it; a task the expert keeps failing is given up after 10 attempts; a task whose goal is
-//! not On/In fails naming the goal.
+//! demos resumes it; a LIBERO-Object flat box goes into the basket; a task the expert keeps failing
+//! is given up after 10 attempts; a task whose goal is not On/In fails naming the goal.
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -149,6 +149,23 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
     let seed1 = demo_seed(&file, "demo_1");
     assert!(seed1 > seed && seed1 < 4, "seeds {seed}, {seed1}");
     assert!(!fram::sim::collect::partial_file(&file).exists());
+}
+
+#[test]
+fn the_expert_puts_a_flat_box_beside_tall_neighbours_into_the_basket() {
+    // LIBERO-Object task 1: the cream cheese box (1.8 cm high) lies beside a tall tomato sauce
+    // can the hand hits if it grasps at the box's centre, and the basket's walls are higher than
+    // its contain region: the expert has to grasp off-centre and carry above the walls.
+    let tmp = tempfile::tempdir().expect("tmp");
+    let o = run_ok(&mut collect_n(tmp.path(), "libero_object", 1, 1, 2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    let file = tmp
+        .path()
+        .join("pick_up_the_cream_cheese_and_place_it_in_the_basket_demo.hdf5");
+    let f = LiberoFile::open(&file).unwrap_or_else(|e| panic!("{e}\n{err}"));
+    assert_eq!(f.demo_names(), ["demo_0"]);
+    let p = f.read_poses("demo_0").expect("poses");
+    assert!(p.actions.iter().any(|a| a[6] > 0.5), "never closed");
 }
 
 #[test]

@@ -7,7 +7,11 @@ OSC_POSE with delta actions in [-1, 1] (0.05 m and 0.5 rad per unit at 20 Hz); g
 +1 close. Phases: above the object, descend, close, lift, above the destination, lower, open,
 retreat. Translation is a clipped proportional controller; the orientation is held top-down
 (fingers closing along world y). Objects wider than the open gripper (bowls) are grasped at the
-rim, on the side along y that is further from other objects. Per-episode randomness (seeded)
+rim, on the side along y that is further from other objects. Narrower objects are grasped across
+their narrow side, off-centre along the long side when the ~0.2 m wide hand would hit a tall
+neighbour at the centre (ray casts against the scene). The carry height clears everything under
+the held object's way to the destination (a basket's walls stand higher than its contain region,
+a neighbour may stand in the way). Per-episode randomness (seeded)
 perturbs approach offsets, heights, speeds and gains so demos are not identical.
 
 Every action is rounded to float32 before it is executed, so the stored actions replay exactly
@@ -137,7 +141,8 @@ class Expert:
         self.place_jitter = rng.uniform(-0.01, 0.01, size=2)
         self.lift_margin = rng.uniform(0.04, 0.07)
         self.yaw = 0.0  # 0: fingers close along world y; pi/2: along world x
-        self.tried = []  # rim grasp sides (axis, sign) already tried
+        self.tried = []  # grasp sides already tried: (axis, sign) at a rim, (axis, offset) across
+        self.side = None
         m = self.sim.model
         self._robot_bodies = {b for b in range(m.nbody)
                               if (m.body(b).name or "").startswith(("robot", "gripper", "mount"))}
@@ -218,6 +223,32 @@ class Expert:
                 worst = max(worst, hz - allowed)
         return worst
 
+    def path_top(self, start_xy, end_xy, margin=0.01):
+        """Highest obstacle (z) under the held object's footprint (its AABB now, `margin`
+        wider) while its centre travels from `start_xy` to `end_xy`: along the straight line and
+        along the per-axis clipped controller's path (diagonal first, then along one axis)."""
+        if mujoco is None:
+            return -np.inf
+        sub = _subtree(self.sim.model, self.inner.obj_body_id[self.obj])
+        lo, hi = self.obj_extent()
+        pos = self.obj_pos()[:2]
+        rel_lo, rel_hi = lo[:2] - pos - margin, hi[:2] - pos + margin
+        d = end_xy - start_xy
+        corner = start_xy + np.sign(d) * np.min(np.abs(d))
+        segments = [(start_xy, end_xy), (start_xy, corner), (corner, end_xy)]
+        top = -np.inf
+        for a, b in segments:
+            n = int(np.ceil(np.linalg.norm(b - a) / 0.02)) + 1
+            for t in np.linspace(0.0, 1.0, n):
+                c = a + t * (b - a)
+                for fx in (0.0, 0.5, 1.0):
+                    for fy in (0.0, 0.5, 1.0):
+                        q = c + rel_lo + np.array([fx, fy]) * (rel_hi - rel_lo)
+                        kind, hz = self._ray_down(q[0], q[1], 1.0, sub)
+                        if kind == "other":
+                            top = max(top, hz)
+        return top
+
     def clear_drop_xy(self, dest_xy, dest_top):
         """Where in the destination region to lower the held object: the point (object
         position) whose footprint (the held object's and the fingers' extent) meets the lowest
@@ -291,9 +322,37 @@ class Expert:
             self.yaw = 0.0 if axis == 1 else np.pi / 2
             self.rim = True
         else:
-            # Fingers close across the narrower horizontal side.
-            self.yaw = 0.0 if width_y <= width_x or width_y <= GRIPPER_OPEN_WIDTH - 0.01 else np.pi / 2
-            z = max(lo[2] + 0.02, min(hi[2] - 0.025, lo[2] + 0.55 * height)) - self.depth
+            # Fingers close across the narrower horizontal side, at the centre if the hand is
+            # clear of the neighbours there (the hand is ~0.2 m wide along the closing axis and
+            # hits a tall neighbour beside a flat box); else shifted along the object's long
+            # side, or closing across the other side where that fits the open gripper.
+            # The pads reach ~1.2 cm below the grip site and the descent stops within 6 mm of
+            # its target: a site at least 1.4 cm above the support keeps a flat box's grasp
+            # at least 1 cm deep.
+            z = max(lo[2] + 0.014, min(hi[2] - 0.025, lo[2] + 0.55 * height) - self.depth)
+            if side is None:
+                first = 1 if width_y <= width_x or width_y <= GRIPPER_OPEN_WIDTH - 0.01 else 0
+                order = []
+                for axis in (first, 1 - first):
+                    w_close, w_long = (width_y, width_x) if axis == 1 else (width_x, width_y)
+                    if axis != first and w_close > GRIPPER_OPEN_WIDTH - 0.01:
+                        continue
+                    reach = max(0.0, w_long / 2 - 0.015)
+                    for off in (0.0, reach / 2, -reach / 2, reach, -reach) if reach > 0.005 else (0.0,):
+                        order.append((axis, round(off, 4)))
+                order = [c for c in order if c not in self.tried] or order
+                scored = []
+                for i, (axis, off) in enumerate(order):
+                    p = xy.copy()
+                    p[1 - axis] += off
+                    scored.append((self._blocked(p, z, axis), i, (axis, off)))
+                clear = [t for t in scored if t[0] <= 0.0]
+                side = (clear[0] if clear else min(scored, key=lambda t: (t[0], t[1])))[2]
+            axis, off = side
+            self.side = side
+            xy = xy.copy()
+            xy[1 - axis] += off
+            self.yaw = 0.0 if axis == 1 else np.pi / 2
             self.rim = False
         xy = xy + self.jitter * (0.3 if self.rim else 1.0)
         return np.array([xy[0], xy[1], z]), lo, hi, centre
@@ -341,7 +400,7 @@ class Expert:
         approach_z = max(self.eef(obs)[2], top + self.above)
         lifted = False
         for _try in range(3):
-            side = self.side if self.rim else None
+            side = self.side
             phase = "approach"
             if go(lambda: np.array([grasp[0], grasp[1], approach_z]), -1.0, 0.008, 120, 0.02):
                 return actions, state["done"], phase
@@ -365,9 +424,11 @@ class Expert:
                 return actions, state["done"], phase
             obj_z0 = self.obj_pos()[2]
             dest_xy, dest_top = self.dest_geometry()
-            # Carry height: the object's bottom clears the destination's top (and what it lifted from).
+            # Carry height: the object's bottom clears the destination's top, what it lifted
+            # from, and everything under its way there (a basket's walls, a tall neighbour).
             grasp_above_bottom = self.eef(state["obs"])[2] - lo[2]
-            carry_z = max(dest_top, top) + grasp_above_bottom + self.lift_margin
+            way_top = self.path_top(self.obj_pos()[:2], dest_xy)
+            carry_z = max(dest_top, top, way_top) + grasp_above_bottom + self.lift_margin
             phase = "lift"
             here = self.eef(state["obs"]).copy()
             if go(lambda: np.array([here[0], here[1], carry_z]), 1.0, 0.01, 80, 0.015):
@@ -383,8 +444,7 @@ class Expert:
             here = self.eef(state["obs"]).copy()
             if hold(here, -1.0, self.open_steps):
                 return actions, state["done"], phase
-            if self.rim:
-                self.tried.append(self.side)
+            self.tried.append(self.side)
             up = here.copy()
             up[2] = approach_z
             if go(lambda: up, -1.0, 0.01, 40, 0.015):
