@@ -4,7 +4,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 use fram::model::{
-    checkpoint, is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
+    checkpoint, euler_integrate, is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation,
+    Targets, Variant,
 };
 
 struct Inputs {
@@ -332,4 +333,28 @@ fn half_precision_compute_follows_f32_with_f32_master_weights() {
         max_diff(&a32, &a16) < 0.05 * scale.max(1.0),
         "chunk f16 vs f32"
     );
+}
+
+#[test]
+fn sampling_with_the_flow_step_cache_equals_euler_over_the_uncached_velocity() {
+    for variant in [Variant::Fram, Variant::MinusTraj] {
+        let cfg = FramConfig::tiny(variant);
+        let (m, _) = build(&cfg);
+        let i = inputs(&cfg, 2, &Device::Cpu);
+        let (a, cond) = m.sample(&obs(&i), &i.noise).expect("sample");
+        let b = euler_integrate(&i.noise, cfg.flow_steps, |x, tau| {
+            let tau = Tensor::full(tau as f32, 2, &Device::Cpu)?;
+            m.velocity(&cond, x, &tau)
+        })
+        .expect("euler");
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v = t
+                .flatten_all()
+                .expect("flat")
+                .to_vec1::<f32>()
+                .expect("vec");
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(bits(&a), bits(&b), "{variant:?}");
+    }
 }

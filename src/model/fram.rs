@@ -265,7 +265,15 @@ impl ExpertBlock {
         })
     }
 
-    fn forward(&self, x: &Tensor, cond: &Tensor, tokens: Option<&Tensor>) -> Result<Tensor> {
+    /// The cross-attention keys and values of the trajectory tokens (reused across flow steps).
+    fn token_kv(&self, tokens: Option<&Tensor>) -> Result<Option<(Tensor, Tensor)>> {
+        match (&self.cross, tokens) {
+            (Some((_, ca)), Some(t)) => Ok(Some(ca.key_values(t)?)),
+            _ => Ok(None),
+        }
+    }
+
+    fn forward(&self, x: &Tensor, cond: &Tensor, kv: Option<&(Tensor, Tensor)>) -> Result<Tensor> {
         let w = x.dim(D::Minus1)?;
         let gb = self.film.forward(cond)?;
         let gamma = gb.narrow(1, 0, w)?.unsqueeze(1)?;
@@ -278,8 +286,8 @@ impl ExpertBlock {
         let mut x = (x + self.film_mlp.forward(&y)?)?;
         let n = self.norm_sa.forward(&x)?;
         x = (&x + self.sa.forward(&n, &n, None)?)?;
-        if let (Some((norm, ca)), Some(t)) = (&self.cross, tokens) {
-            x = (&x + ca.forward(&norm.forward(&x)?, t, None)?)?;
+        if let (Some((norm, ca)), Some((k, v))) = (&self.cross, kv) {
+            x = (&x + ca.forward_kv(&norm.forward(&x)?, k, v, None)?)?;
         }
         &x + self.ffn.forward(&self.norm_ffn.forward(&x)?)?
     }
@@ -324,20 +332,46 @@ impl ActionExpert {
         })
     }
 
+    /// What does not depend on (A_τ, τ): the condition MLPs of c_t and e_ℓ and each block's
+    /// cross-attention K/V of the trajectory tokens, computed once per chunk.
+    fn prepare(&self, cond: &Condition) -> Result<ExpertCache> {
+        Ok(ExpertCache {
+            c: self.cond_c.forward(&cond.c)?,
+            e: self.cond_e.forward(&cond.e)?,
+            kv: self
+                .blocks
+                .iter()
+                .map(|b| b.token_kv(cond.tokens.as_ref()))
+                .collect::<Result<_>>()?,
+        })
+    }
+
     /// A_τ (B, H, d_a), τ (B,) → velocity (B, H, d_a).
-    fn forward(&self, a_tau: &Tensor, tau: &Tensor, cond: &Condition) -> Result<Tensor> {
+    fn forward(&self, a_tau: &Tensor, tau: &Tensor, cache: &ExpertCache) -> Result<Tensor> {
         let emb_tau = timestep_embedding(tau, self.width, tau.device())?.to_dtype(a_tau.dtype())?;
-        let c = ((self.cond_c.forward(&cond.c)? + self.cond_tau.forward(&emb_tau)?)?
-            + self.cond_e.forward(&cond.e)?)?
-        .gelu()?;
+        let c = ((&cache.c + self.cond_tau.forward(&emb_tau)?)? + &cache.e)?.gelu()?;
         let x = self.act_in.forward(a_tau)?;
         let mut x = x.broadcast_add(&cast_like(&self.pos, &x)?)?;
-        for b in &self.blocks {
-            x = b.forward(&x, &c, cond.tokens.as_ref())?;
+        for (b, kv) in self.blocks.iter().zip(&cache.kv) {
+            x = b.forward(&x, &c, kv.as_ref())?;
         }
         self.act_out.forward(&self.norm_out.forward(&x)?)
     }
 }
+
+/// The part of the action expert's computation shared by all flow steps of one chunk
+/// (see [`Fram::prepare_expert`]).
+pub struct ExpertCache {
+    /// The c_t condition MLP's output.
+    c: Tensor,
+    /// The e_ℓ condition MLP's output.
+    e: Tensor,
+    /// Per expert block, the cross-attention keys and values of the trajectory tokens Ẑ_t
+    /// (`None` in −Traj).
+    kv: Vec<Option<(Tensor, Tensor)>>,
+}
+
+impl ActionExpert {}
 
 /// The whole FRAM policy (trainable parts; the frozen text encoder lives outside).
 pub struct Fram {
@@ -563,8 +597,24 @@ impl Fram {
     /// A_τ and the result are f32 (or whatever `a_tau` is); the expert runs in the compute
     /// dtype, τ's embedding is computed in τ's dtype (bf16 would alias its 4e-3 period).
     pub fn velocity(&self, cond: &Condition, a_tau: &Tensor, tau: &Tensor) -> Result<Tensor> {
+        self.velocity_cached(&self.prepare_expert(cond)?, a_tau, tau)
+    }
+
+    /// What [`Fram::velocity`] computes from the condition alone, to reuse across the flow
+    /// steps of one chunk with [`Fram::velocity_cached`].
+    pub fn prepare_expert(&self, cond: &Condition) -> Result<ExpertCache> {
+        self.expert.prepare(cond)
+    }
+
+    /// [`Fram::velocity`] from a [`Fram::prepare_expert`] cache: the same values.
+    pub fn velocity_cached(
+        &self,
+        cache: &ExpertCache,
+        a_tau: &Tensor,
+        tau: &Tensor,
+    ) -> Result<Tensor> {
         self.expert
-            .forward(&a_tau.to_dtype(cond.c.dtype())?, tau, cond)?
+            .forward(&a_tau.to_dtype(cache.c.dtype())?, tau, cache)?
             .to_dtype(a_tau.dtype())
     }
 
@@ -612,9 +662,10 @@ impl Fram {
     pub fn sample(&self, obs: &Observation, noise: &Tensor) -> Result<(Tensor, Condition)> {
         let cond = self.encode(obs, false)?;
         let b = noise.dim(0)?;
+        let cache = self.prepare_expert(&cond)?;
         let a = euler_integrate(noise, self.cfg.flow_steps, |a, tau| {
             let tau = Tensor::full(tau as f32, b, noise.device())?;
-            self.velocity(&cond, a, &tau)
+            self.velocity_cached(&cache, a, &tau)
         })?;
         Ok((a, cond))
     }

@@ -219,19 +219,42 @@ impl MultiHeadAttention {
     ///   row is masked the row attends uniformly rather than producing NaN).
     /// * returns `(B, Lq, dim)`.
     pub fn forward(&self, q: &Tensor, kv: &Tensor, key_mask: Option<&Tensor>) -> Result<Tensor> {
+        let (kh, vh) = self.key_values(kv)?;
+        self.forward_kv(q, &kh, &vh, key_mask)
+    }
+
+    /// The projected keys and values of `kv` (B, Lk, kv_dim), each `(B, H, Lk, hd)`: what
+    /// [`MultiHeadAttention::forward_kv`] takes, to reuse across queries on the same memory.
+    pub fn key_values(&self, kv: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, lk, _) = kv.dims3()?;
+        let kh = self.split(self.k_proj.forward(kv)?, b, lk)?;
+        let vh = self.split(self.v_proj.forward(kv)?, b, lk)?;
+        Ok((kh, vh))
+    }
+
+    fn split(&self, t: Tensor, b: usize, l: usize) -> Result<Tensor> {
+        t.reshape((b, l, self.heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// [`MultiHeadAttention::forward`] with the keys and values already projected by
+    /// [`MultiHeadAttention::key_values`].
+    pub fn forward_kv(
+        &self,
+        q: &Tensor,
+        kh: &Tensor,
+        vh: &Tensor,
+        key_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let (b, lq, _) = q.dims3()?;
-        let (bk, lk, _) = kv.dims3()?;
+        let (bk, _, lk, _) = kh.dims4()?;
         if bk != b {
             bail!("MultiHeadAttention: batch mismatch q {b} vs kv {bk}");
         }
         let (h, hd) = (self.heads, self.head_dim);
-        let split = |t: Tensor, l: usize| -> Result<Tensor> {
-            t.reshape((b, l, h, hd))?.transpose(1, 2)?.contiguous()
-        };
         let scale = 1.0 / (hd as f64).sqrt();
-        let qh = (split(self.q_proj.forward(q)?, lq)? * scale)?; // (B, H, Lq, hd)
-        let kh = split(self.k_proj.forward(kv)?, lk)?; // (B, H, Lk, hd)
-        let vh = split(self.v_proj.forward(kv)?, lk)?; // (B, H, Lk, hd)
+        let qh = (self.split(self.q_proj.forward(q)?, b, lq)? * scale)?; // (B, H, Lq, hd)
         let mut scores = qh.matmul(&kh.t()?)?; // (B, H, Lq, Lk)
         if let Some(mask) = key_mask {
             let (mb, ml) = mask.dims2()?;
@@ -246,7 +269,7 @@ impl MultiHeadAttention {
         }
         let attn = softmax_last_dim(&scores)?;
         let out = attn
-            .matmul(&vh)? // (B, H, Lq, hd)
+            .matmul(vh)? // (B, H, Lq, hd)
             .transpose(1, 2)?
             .reshape((b, lq, h * hd))?;
         self.out_proj.forward(&out)

@@ -18,7 +18,10 @@ mod test_util;
 pub mod toy_text;
 
 pub use config::{FramConfig, Variant};
-pub use fram::{Condition, FlowNoise, Fram, LossWeights, Losses, Observation, Targets};
+pub use fram::{
+    euler_integrate, Condition, ExpertCache, FlowNoise, Fram, LossWeights, Losses, Observation,
+    Targets,
+};
 
 use candle_nn::VarMap;
 

@@ -24,6 +24,8 @@ use std::collections::{HashMap, HashSet};
 
 use candle_core::{backprop::GradStore, bail, DType, Device, Result, Tensor, Var};
 
+use super::fused;
+
 /// A set of trainable variables sharing one learning rate, e.g. `"backbone"` at
 /// 2×10⁻⁵ and `"rest"` at 4×10⁻⁴ (paper §IV-A).
 pub struct ParamGroup {
@@ -134,6 +136,8 @@ pub struct Adam {
     cfg: AdamConfig,
     /// Number of applied (not skipped) calls of [`Adam::step`].
     steps: u64,
+    /// Whether the in-place kernels of `fused` may be used (tests compare both paths).
+    fused: bool,
 }
 
 /// Name of the global step counter in [`Adam::state`].
@@ -247,6 +251,7 @@ impl Adam {
             groups: out,
             cfg,
             steps: 0,
+            fused: true,
         })
     }
 
@@ -317,6 +322,28 @@ impl Adam {
             let group = &mut self.groups[gi];
             let lr = group.lr;
             let s = &mut group.slots[si];
+            let t = s.t + 1;
+            // Bias corrections in f64 on the host (torch uses Python floats likewise);
+            // exponent saturates harmlessly (β^t → 0) for huge t.
+            let texp = i32::try_from(t).unwrap_or(i32::MAX);
+            let bc1 = 1.0 - beta1.powi(texp);
+            let bc2 = 1.0 - beta2.powi(texp);
+            let theta_raw = s.var.as_tensor();
+            if self.fused && fused::applies(&[theta_raw, &s.m, &s.v, &grad]) {
+                // The same update in three in-place passes (bit for bit, see `fused`).
+                fused::adam_update(
+                    theta_raw,
+                    &s.m,
+                    &s.v,
+                    &grad,
+                    (clip_scale != 1.0).then_some(clip_scale),
+                    (weight_decay != 0.0).then_some(weight_decay),
+                    (beta1, beta2, eps),
+                    (lr / bc1, 1.0 / bc2.sqrt()),
+                )?;
+                s.t = t;
+                continue;
+            }
             let theta_raw = s.var.as_detached_tensor();
             let theta = theta_raw.to_dtype(DType::F32)?;
             let mut g = if clip_scale != 1.0 {
@@ -327,14 +354,8 @@ impl Adam {
             if weight_decay != 0.0 {
                 g = (g + theta.affine(weight_decay, 0.0)?)?;
             }
-            let t = s.t + 1;
             let m = (s.m.affine(beta1, 0.0)? + g.affine(1.0 - beta1, 0.0)?)?;
             let v = (s.v.affine(beta2, 0.0)? + g.sqr()?.affine(1.0 - beta2, 0.0)?)?;
-            // Bias corrections in f64 on the host (torch uses Python floats likewise);
-            // exponent saturates harmlessly (β^t → 0) for huge t.
-            let texp = i32::try_from(t).unwrap_or(i32::MAX);
-            let bc1 = 1.0 - beta1.powi(texp);
-            let bc2 = 1.0 - beta2.powi(texp);
             // m̂/(√v̂ + ε) = (m/bc1) / (√v/√bc2 + ε)
             let denom = v.sqrt()?.affine(1.0 / bc2.sqrt(), eps)?;
             let update = m.affine(lr / bc1, 0.0)?.div(&denom)?;
@@ -386,8 +407,9 @@ impl Adam {
         let mut out = Vec::new();
         for g in &self.groups {
             for s in &g.slots {
-                out.push((format!("m.{}", s.name), s.m.clone()));
-                out.push((format!("v.{}", s.name), s.v.clone()));
+                // Copies: the moments are updated in place by later steps.
+                out.push((format!("m.{}", s.name), s.m.copy()?));
+                out.push((format!("v.{}", s.name), s.v.copy()?));
                 out.push((
                     format!("t.{}", s.name),
                     counter_tensor(s.t, &format!("t.{}", s.name))?,
@@ -479,6 +501,8 @@ pub struct Ema {
     index: HashMap<String, usize>,
     /// Raw var values saved by the first [`Ema::swap`], `Some` while swapped.
     backup: Option<Vec<Tensor>>,
+    /// Whether the in-place kernel of `fused` may be used (tests compare both paths).
+    fused: bool,
 }
 
 impl Ema {
@@ -509,6 +533,7 @@ impl Ema {
             shadow,
             index,
             backup: None,
+            fused: true,
         })
     }
 
@@ -564,18 +589,25 @@ impl Ema {
         let idx = self.match_vars(vars)?;
         let d = self.decay;
         for ((_, var), i) in vars.iter().zip(idx) {
-            let theta = var.as_detached_tensor().to_dtype(DType::F32)?;
             let s = &self.shadow[i].1;
+            if self.fused && fused::applies(&[s, var.as_tensor()]) {
+                fused::ema_update(s, var.as_tensor(), d)?;
+                continue;
+            }
+            let theta = var.as_detached_tensor().to_dtype(DType::F32)?;
             let new = (s.affine(d, 0.0)? + theta.affine(1.0 - d, 0.0)?)?;
             self.shadow[i].1 = new;
         }
         Ok(())
     }
 
-    /// The EMA weights (f32) by var name, in construction order. Always the EMA weights,
-    /// also while swapped.
-    pub fn tensors(&self) -> Vec<(String, Tensor)> {
-        self.shadow.clone()
+    /// A copy of the EMA weights (f32) by var name, in construction order (the shadow is
+    /// updated in place by later steps). Always the EMA weights, also while swapped.
+    pub fn tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        self.shadow
+            .iter()
+            .map(|(n, t)| Ok((n.clone(), t.copy()?)))
+            .collect()
     }
 
     /// Restores shadow weights written by [`Ema::tensors`], by name (other keys are
@@ -663,6 +695,102 @@ mod tests {
             g.insert(v.as_tensor(), Tensor::new(*vals, &cpu()).unwrap());
         }
         g
+    }
+
+    /// Deterministic pseudo-random values in [-1, 1).
+    fn noise(n: usize, seed: u64) -> Vec<f32> {
+        let mut x = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fused_kernels_match_the_tensor_path_bit_for_bit() {
+        // Sizes below and above fused::CHUNK (the rayon split), an odd one; clipping and
+        // weight decay on; a var that misses its gradient in one step.
+        let sizes = [7usize, 40_000, 100_003];
+        let run = |fused: bool| {
+            let vars: Vec<(String, Var)> = sizes
+                .iter()
+                .enumerate()
+                .map(|(i, &n)| {
+                    let prefix = if i == 0 { BACKBONE_PREFIX } else { "" };
+                    (
+                        format!("{prefix}w{i}"),
+                        Var::new(noise(n, i as u64), &cpu()).unwrap(),
+                    )
+                })
+                .collect();
+            let cfg = AdamConfig {
+                weight_decay: 0.01,
+                ..Default::default()
+            };
+            let mut adam = Adam::new(backbone_groups(&vars, 2e-5, 4e-4), cfg).unwrap();
+            adam.fused = fused;
+            let mut ema = Ema::new(&vars, 0.995).unwrap();
+            ema.fused = fused;
+            let mut norms = Vec::new();
+            for step in 0..4u64 {
+                let mut g = GradStore::default();
+                for (i, (_, v)) in vars.iter().enumerate() {
+                    if step == 2 && i == 1 {
+                        continue;
+                    }
+                    let vals = noise(sizes[i], 100 + step * 10 + i as u64);
+                    g.insert(v.as_tensor(), Tensor::new(vals, &cpu()).unwrap());
+                }
+                let clip = if step % 2 == 0 { Some(0.5) } else { None };
+                norms.push(adam.step(&g, clip).unwrap());
+                ema.update(&vars).unwrap();
+            }
+            let mut out: Vec<Vec<u32>> = vars.iter().map(|(_, v)| bits(v.as_tensor())).collect();
+            out.extend(
+                adam.state()
+                    .unwrap()
+                    .iter()
+                    .filter(|(n, _)| !n.starts_with('t') && n != "step")
+                    .map(|(_, t)| bits(t)),
+            );
+            out.extend(ema.tensors().unwrap().iter().map(|(_, t)| bits(t)));
+            (out, norms)
+        };
+        let (fused, fused_norms) = run(true);
+        let (plain, plain_norms) = run(false);
+        assert_eq!(fused_norms, plain_norms);
+        assert!(fused_norms.iter().any(|s| s.clip_scale != 1.0));
+        assert_eq!(fused.len(), plain.len());
+        for (i, (a, b)) in fused.iter().zip(&plain).enumerate() {
+            assert!(a == b, "tensor {i} differs");
+        }
+    }
+
+    #[test]
+    fn state_and_ema_tensors_are_snapshots() {
+        let w = var(&[1.0, 2.0]);
+        let vars = vec![("w".to_string(), w.clone())];
+        let mut adam = Adam::new(
+            vec![one_group("rest", 0.1, &[("w", &w)])],
+            Default::default(),
+        )
+        .unwrap();
+        let mut ema = Ema::new(&vars, 0.5).unwrap();
+        adam.step(&grads_of(&[(&w, &[1.0, -1.0])]), None).unwrap();
+        ema.update(&vars).unwrap();
+        let (state, shadow) = (state_map(&adam), ema.tensors().unwrap());
+        let (m, e) = (bits(&state["m.w"]), bits(&shadow[0].1));
+        adam.step(&grads_of(&[(&w, &[1.0, -1.0])]), None).unwrap();
+        ema.update(&vars).unwrap();
+        assert_eq!(bits(&state["m.w"]), m);
+        assert_eq!(bits(&shadow[0].1), e);
+        assert_ne!(bits(&state_map(&adam)["m.w"]), m);
     }
 
     fn state_map(a: &Adam) -> HashMap<String, Tensor> {
@@ -977,7 +1105,7 @@ mod tests {
         for (n, t) in opt1.state().unwrap() {
             ckpt.insert(format!("optim.{n}"), t);
         }
-        for (n, t) in ema1.tensors() {
+        for (n, t) in ema1.tensors().unwrap() {
             ckpt.insert(format!("ema.{n}"), t);
         }
         let path = std::env::temp_dir().join(format!(
@@ -1026,7 +1154,12 @@ mod tests {
             }
         }
         assert_eq!(sf["t.c"].to_scalar::<i64>().unwrap(), 3);
-        for ((n, ef), (_, e2)) in ema_full.tensors().iter().zip(&ema2.tensors()) {
+        for ((n, ef), (_, e2)) in ema_full
+            .tensors()
+            .unwrap()
+            .iter()
+            .zip(&ema2.tensors().unwrap())
+        {
             assert_eq!(bits(ef), bits(e2), "ema {n}");
         }
         // The run really moved: the resumed weights differ from the 3-step ones.
@@ -1054,7 +1187,7 @@ mod tests {
         let want: Vec<f64> = (0..3)
             .map(|i| d * (d * th0[i] + (1.0 - d) * th1[i]) + (1.0 - d) * th2[i])
             .collect();
-        let shadow = ema.tensors()[0].1.to_vec1::<f32>().unwrap();
+        let shadow = ema.tensors().unwrap()[0].1.to_vec1::<f32>().unwrap();
         assert_close(&shadow, &want, 1e-6);
         // Not vacuous: the shadow differs from both θ₀ and θ₂.
         assert!((f64::from(shadow[0]) - th0[0]).abs() > 1e-3);
@@ -1062,13 +1195,16 @@ mod tests {
         let raw = bits(w.as_tensor());
         ema.swap(&vars).unwrap();
         assert!(ema.is_swapped());
-        assert_eq!(bits(w.as_tensor()), bits(&ema.tensors()[0].1));
+        assert_eq!(bits(w.as_tensor()), bits(&ema.tensors().unwrap()[0].1));
         assert!(ema.update(&vars).is_err());
         ema.swap(&vars).unwrap();
         assert!(!ema.is_swapped());
         assert_eq!(bits(w.as_tensor()), raw);
         // The shadow survived the round trip.
-        assert_eq!(ema.tensors()[0].1.to_vec1::<f32>().unwrap(), shadow);
+        assert_eq!(
+            ema.tensors().unwrap()[0].1.to_vec1::<f32>().unwrap(),
+            shadow
+        );
     }
 
     /// (7) Vars without a gradient keep their values and moments.

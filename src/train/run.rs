@@ -267,7 +267,7 @@ fn save_checkpoint(
     for (n, v) in c.opt.state()? {
         t.insert(format!("adam.{n}"), v);
     }
-    for (n, v) in c.ema.tensors() {
+    for (n, v) in c.ema.tensors()? {
         t.insert(format!("ema.{n}"), v);
     }
     let tp = tmp.join("train.safetensors");
