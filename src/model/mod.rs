@@ -10,6 +10,7 @@ pub mod hub;
 pub mod init;
 pub mod layers;
 pub mod loss;
+pub mod pool;
 pub mod resnet;
 pub mod sampler;
 pub mod siglip_text;

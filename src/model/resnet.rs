@@ -7,7 +7,8 @@
 //! Everything here is written from ops that candle can differentiate, because the trunk is
 //! fine-tuned:
 //!
-//! * the stem max-pool (3×3, stride 2, padding 1) is [`max_pool2d_padded`]: `-inf` padding and a
+//! * the stem max-pool (3×3, stride 2, padding 1) and the ReLUs are the one-pass CPU kernels of
+//!   [`super::pool`]; elsewhere the pool is [`max_pool2d_padded`]: `-inf` padding and a
 //!   separable max over the shifted strided views (candle's `max_pool2d` has no padding and no
 //!   backward when kernel ≠ stride);
 //! * [`BatchNorm2d`] normalises with batch statistics in train mode (biased variance, like torch)
@@ -23,6 +24,8 @@
 //! Convolutions run in the input dtype; use f32 on CPU (candle has no BF16 conv2d there).
 use candle_core::{bail, DType, Result, Tensor, Var};
 use candle_nn::{Conv2dConfig, Init, VarBuilder};
+
+use super::pool::{max_pool2d, relu};
 
 /// Channels of the `layer3` output.
 pub const OUT_CHANNELS: usize = 256;
@@ -349,14 +352,14 @@ impl BasicBlock {
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.conv1.forward(x)?;
-        let y = self.bn1.forward_t(&y, train)?.relu()?;
+        let y = relu(&self.bn1.forward_t(&y, train)?)?;
         let y = self.conv2.forward(&y)?;
         let y = self.bn2.forward_t(&y, train)?;
         let identity = match &self.downsample {
             Some((c, bn)) => bn.forward_t(&c.forward(x)?, train)?,
             None => x.clone(),
         };
-        (y + identity)?.relu()
+        relu(&(y + identity)?)
     }
 
     fn batch_norms<'a>(&'a self, prefix: &str, out: &mut Vec<(String, &'a BatchNorm2d)>) {
@@ -413,8 +416,8 @@ impl ResNet18Trunk {
             bail!("ResNet18Trunk: expected (B,3,H,W), got {:?}", x.shape());
         }
         let x = self.conv1.forward(x)?;
-        let x = self.bn1.forward_t(&x, train)?.relu()?;
-        let mut x = max_pool2d_padded(&x, 3, 2, 1)?;
+        let x = relu(&self.bn1.forward_t(&x, train)?)?;
+        let mut x = max_pool2d(&x, 3, 2, 1)?;
         for blocks in &self.layers {
             for block in blocks {
                 x = block.forward_t(&x, train)?;

@@ -1,0 +1,345 @@
+//! The ResNet trunk's ReLU and stem max-pool as CPU f32 candle custom ops with one-pass
+//! backwards (candle's own backwards take 4–6 full-size passes each: a zeros tensor, a
+//! comparison, a cast, a product; the separable max-pool also pads and narrows).
+//!
+//! * [`relu`]: `y = max(x, 0)`; `dx = dy · [y > 0]`, torch's convention (no gradient at 0;
+//!   candle's `relu` passes it at exactly 0).
+//! * [`max_pool2d`]: a k×k window with stride and implicit −∞ padding, floor mode, equal to
+//!   `torch.nn.MaxPool2d(k, stride, padding)`; the backward gives each output's gradient to the
+//!   first maximum of its window in row-major order (torch's choice on ties) and sums where
+//!   windows overlap.
+//!
+//! Planes (one image channel each) are spread over the rayon threads. Other devices and dtypes
+//! use candle's ops ([`relu`]) or [`super::resnet::max_pool2d_padded`].
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::conv::dims4;
+
+/// Elements per rayon task of the element-wise ops.
+const CHUNK: usize = 1 << 14;
+
+fn fast(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32
+}
+
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
+        bail!("{op}: expected a contiguous f32 tensor");
+    };
+    match v.get(a..b) {
+        Some(d) => Ok(d),
+        None => bail!("{op}: layout out of the storage's bounds"),
+    }
+}
+
+/// ReLU; the fused op on CPU f32, candle's elsewhere.
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if !fast(x) {
+        return x.relu();
+    }
+    x.contiguous()?.apply_op1(Relu)
+}
+
+struct Relu;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "fram-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, self.name())?;
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .for_each(|(y, x)| {
+                for (y, x) in y.iter_mut().zip(x) {
+                    *y = x.max(0.0);
+                }
+            });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad.contiguous()?, &ReluBwd)?))
+    }
+}
+
+/// `(y, dy) → dy · [y > 0]`.
+struct ReluBwd;
+
+impl CustomOp2 for ReluBwd {
+    fn name(&self) -> &'static str {
+        "fram-relu-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (y, dy) = (slice(s1, l1, op)?, slice(s2, l2, op)?);
+        if y.len() != dy.len() {
+            bail!("{op}: {} values, gradient {}", y.len(), dy.len());
+        }
+        let mut dx = vec![0f32; y.len()];
+        dx.par_chunks_mut(CHUNK)
+            .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
+            .for_each(|(dx, (y, dy))| {
+                for ((dx, y), dy) in dx.iter_mut().zip(y).zip(dy) {
+                    *dx = if *y > 0.0 { *dy } else { 0.0 };
+                }
+            });
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// Window geometry of one plane.
+#[derive(Debug, Clone, Copy)]
+struct Pool {
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl Pool {
+    fn out(&self, len: usize) -> Result<usize> {
+        let padded = len + 2 * self.padding;
+        if padded < self.kernel {
+            bail!(
+                "max-pool: size {len} + 2·{} padding is smaller than the kernel {}",
+                self.padding,
+                self.kernel
+            );
+        }
+        Ok((padded - self.kernel) / self.stride + 1)
+    }
+
+    /// The input rows (or columns) of output index `o`, clipped to the plane.
+    fn window(&self, o: usize, len: usize) -> std::ops::Range<usize> {
+        let start = (o * self.stride).saturating_sub(self.padding);
+        let end = (o * self.stride + self.kernel)
+            .saturating_sub(self.padding)
+            .min(len);
+        start..end
+    }
+
+    /// Index (within the plane) and value of the first maximum of output (oy, ox)'s window.
+    fn argmax(&self, p: &[f32], h: usize, w: usize, oy: usize, ox: usize) -> (usize, f32) {
+        let mut best = (usize::MAX, f32::NEG_INFINITY);
+        for y in self.window(oy, h) {
+            for x in self.window(ox, w) {
+                let v = p[y * w + x];
+                if v > best.1 || best.0 == usize::MAX {
+                    best = (y * w + x, v);
+                }
+            }
+        }
+        best
+    }
+}
+
+/// `torch.nn.MaxPool2d(kernel, stride, padding)` on `(B, C, H, W)`; the fused op on CPU f32,
+/// [`super::resnet::max_pool2d_padded`] elsewhere.
+pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
+    if x.rank() != 4 || !fast(x) {
+        return super::resnet::max_pool2d_padded(x, kernel, stride, padding);
+    }
+    if kernel == 0 || stride == 0 || 2 * padding > kernel {
+        bail!("max_pool2d: need kernel ≥ 1, stride ≥ 1, padding ≤ kernel/2 (got {kernel}, {stride}, {padding})");
+    }
+    x.contiguous()?.apply_op1(MaxPool(Pool {
+        kernel,
+        stride,
+        padding,
+    }))
+}
+
+struct MaxPool(Pool);
+
+impl CustomOp1 for MaxPool {
+    fn name(&self) -> &'static str {
+        "fram-max-pool"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (b, c, h, w) = dims4(l, op)?;
+        let x = slice(s, l, op)?;
+        let (ho, wo) = (self.0.out(h)?, self.0.out(w)?);
+        let mut y = vec![0f32; b * c * ho * wo];
+        if ho * wo > 0 {
+            y.par_chunks_mut(ho * wo)
+                .zip(x.par_chunks(h * w))
+                .for_each(|(yp, xp)| {
+                    for oy in 0..ho {
+                        for ox in 0..wo {
+                            yp[oy * wo + ox] = self.0.argmax(xp, h, w, oy, ox).1;
+                        }
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(y), Shape::from((b, c, ho, wo))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &MaxPoolBwd(self.0),
+        )?))
+    }
+}
+
+/// `(x, dy) → dx`: each output's gradient added at its window's first maximum.
+struct MaxPoolBwd(Pool);
+
+impl CustomOp2 for MaxPoolBwd {
+    fn name(&self) -> &'static str {
+        "fram-max-pool-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (b, c, h, w) = dims4(l1, op)?;
+        let (ho, wo) = (self.0.out(h)?, self.0.out(w)?);
+        if dims4(l2, op)? != (b, c, ho, wo) {
+            bail!("{op}: gradient {:?} for input {:?}", l2.dims(), l1.dims());
+        }
+        let (x, dy) = (slice(s1, l1, op)?, slice(s2, l2, op)?);
+        let mut dx = vec![0f32; x.len()];
+        if ho * wo > 0 {
+            dx.par_chunks_mut(h * w)
+                .zip(x.par_chunks(h * w).zip(dy.par_chunks(ho * wo)))
+                .for_each(|(dxp, (xp, dyp))| {
+                    for oy in 0..ho {
+                        for ox in 0..wo {
+                            let (i, _) = self.0.argmax(xp, h, w, oy, ox);
+                            dxp[i] += dyp[oy * wo + ox];
+                        }
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::resnet::max_pool2d_padded;
+    use crate::model::test_util::max_abs;
+    use candle_core::{Device, Var};
+
+    /// Distinct values (no ties), both signs.
+    fn input(dims: (usize, usize, usize, usize), seed: u64) -> Var {
+        let n = dims.0 * dims.1 * dims.2 * dims.3;
+        let mut x = seed.wrapping_mul(0x9E3779B97F4A7C15) | 1;
+        let v: Vec<f32> = (0..n)
+            .map(|i| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                ((x >> 41) as f32 / (1u64 << 23) as f32 - 0.5) + i as f32 * 1e-7
+            })
+            .collect();
+        Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).expect("tensor")).expect("var")
+    }
+
+    /// Values and input gradients (under a non-uniform upstream gradient) of `f` at `x`.
+    fn value_and_grad(x: &Var, f: impl Fn(&Tensor) -> Result<Tensor>) -> (Tensor, Tensor) {
+        let y = f(x.as_tensor()).expect("forward");
+        let weights = input(y.dims4().expect("dims"), 99);
+        let loss = (&y * weights.as_tensor())
+            .expect("mul")
+            .sum_all()
+            .expect("sum");
+        let g = loss.backward().expect("backward");
+        (y, g.get(x.as_tensor()).expect("grad").clone())
+    }
+
+    #[test]
+    fn relu_matches_candle_in_values_and_gradients() {
+        for dims in [(1, 1, 1, 1), (2, 3, 5, 7), (3, 4, 33, 65)] {
+            let x = input(dims, 1);
+            let (y, g) = value_and_grad(&x, relu);
+            let (y_ref, g_ref) = value_and_grad(&x, |t| t.relu());
+            assert_eq!(max_abs(&(y - y_ref).expect("sub")), 0.0, "{dims:?}");
+            assert_eq!(max_abs(&(g - g_ref).expect("sub")), 0.0, "{dims:?}");
+        }
+        // A strided (transposed) input.
+        let x = input((2, 3, 4, 5), 2);
+        let f = |t: &Tensor| t.transpose(2, 3);
+        let (y, g) = value_and_grad(&x, |t| relu(&f(t)?));
+        let (y_ref, g_ref) = value_and_grad(&x, |t| f(t)?.relu());
+        assert_eq!(max_abs(&(y - y_ref).expect("sub")), 0.0);
+        assert_eq!(max_abs(&(g - g_ref).expect("sub")), 0.0);
+    }
+
+    #[test]
+    fn relu_gives_no_gradient_at_zero_as_torch() {
+        let x = Var::new(&[-1f32, 0.0, 2.0], &Device::Cpu).expect("var");
+        let t = x.as_tensor().reshape((1, 1, 1, 3)).expect("reshape");
+        let g = relu(&t)
+            .expect("relu")
+            .sum_all()
+            .expect("sum")
+            .backward()
+            .expect("bwd");
+        let g = g
+            .get(x.as_tensor())
+            .expect("grad")
+            .to_vec1::<f32>()
+            .expect("vec");
+        assert_eq!(g, [0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn max_pool_matches_the_primitive_pool_in_values_and_gradients() {
+        // The stem's 3×3/2/1 at even and odd sizes, batch 1, and other windows.
+        let cases = [
+            ((1, 1, 8, 8), 3, 2, 1),
+            ((2, 3, 9, 7), 3, 2, 1),
+            ((1, 4, 112, 112), 3, 2, 1),
+            ((2, 2, 6, 5), 2, 2, 0),
+            ((1, 2, 7, 9), 3, 1, 1),
+            ((1, 1, 5, 5), 1, 1, 0),
+        ];
+        for (dims, k, s, p) in cases {
+            let x = input(dims, 3);
+            let (y, g) = value_and_grad(&x, |t| max_pool2d(t, k, s, p));
+            let (y_ref, g_ref) = value_and_grad(&x, |t| max_pool2d_padded(t, k, s, p));
+            assert_eq!(y.dims(), y_ref.dims(), "{dims:?} k{k} s{s} p{p}");
+            assert_eq!(
+                max_abs(&(y - y_ref).expect("sub")),
+                0.0,
+                "{dims:?} k{k} s{s} p{p}"
+            );
+            let err = max_abs(&(g - g_ref).expect("sub"));
+            assert!(err < 1e-6, "{dims:?} k{k} s{s} p{p}: gradient error {err}");
+        }
+    }
+
+    #[test]
+    fn max_pool_gives_a_tie_to_the_first_maximum() {
+        let x = Var::new(&[1f32, 1.0, 1.0, 1.0], &Device::Cpu).expect("var");
+        let t = x.as_tensor().reshape((1, 1, 2, 2)).expect("reshape");
+        let y = max_pool2d(&t, 2, 2, 0).expect("pool");
+        let g = y.sum_all().expect("sum").backward().expect("bwd");
+        let g = g
+            .get(x.as_tensor())
+            .expect("grad")
+            .to_vec1::<f32>()
+            .expect("vec");
+        assert_eq!(g, [1.0, 0.0, 0.0, 0.0]);
+    }
+}
