@@ -1,5 +1,6 @@
 //! Model benchmark (CPU, f32, random weights from a `VarMap`): the batch-1 latency of one action
-//! chunk (encode + flow steps), one training step at batch 8 (forward / backward / AdamW), and
+//! chunk (encode + flow steps), one training step at batch 8 (forward / backward / fram-train's
+//! optimiser: Adam with the paper's two learning rates, clipping at 1.0, the EMA update), and
 //! the GFLOP/s achieved against an analytic FLOP estimate. Run with `cargo bench --bench model`;
 //! the report is printed and written to `target/bench/model.md` (or `model.<tag>.md` when
 //! `RAYON_NUM_THREADS` or the glibc `MALLOC_*` tunables are set, so that runs under a different
@@ -17,10 +18,11 @@ use std::fmt::Write as _;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use fram::model::{
     is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
 };
+use fram::train::optim::{backbone_groups, Adam, AdamConfig, Ema};
 
 /// Batch of the training step.
 const TRAIN_BATCH: usize = 8;
@@ -252,17 +254,20 @@ impl Model {
         Model { fram, varmap }
     }
 
-    /// Trainable variables (not the batch-norm running statistics).
-    fn trainable(&self) -> Vec<Var> {
+    /// Trainable variables (not the batch-norm running statistics), by name.
+    fn trainable(&self) -> Vec<(String, Var)> {
         let data = self.varmap.data().lock().expect("varmap lock");
-        let mut named: Vec<(&String, &Var)> =
-            data.iter().filter(|(name, _)| !is_buffer(name)).collect();
-        named.sort_by(|a, b| a.0.cmp(b.0));
-        named.into_iter().map(|(_, v)| v.clone()).collect()
+        let mut named: Vec<(String, Var)> = data
+            .iter()
+            .filter(|(name, _)| !is_buffer(name))
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named
     }
 
     fn trainable_params(&self) -> usize {
-        self.trainable().iter().map(|v| v.elem_count()).sum()
+        self.trainable().iter().map(|(_, v)| v.elem_count()).sum()
     }
 }
 
@@ -342,12 +347,13 @@ fn bench_latency(
         let t0 = Instant::now();
         let cond = m.fram.encode(&inp.obs(), false)?;
         let t_enc = ms(t0);
-        // The Euler loop of `Fram::sample`.
+        // The Euler loop of `Fram::sample` (the condition's part of the expert computed once).
         let t1 = Instant::now();
+        let cache = m.fram.prepare_expert(&cond)?;
         let mut a = inp.a0.clone();
         for s in 0..steps {
             let tau = Tensor::full((s as f64 * dt) as f32, 1, &dev)?;
-            a = (&a + (m.fram.velocity(&cond, &a, &tau)? * dt)?)?;
+            a = (&a + (m.fram.velocity_cached(&cache, &a, &tau)? * dt)?)?;
         }
         std::hint::black_box(a.to_vec3::<f32>()?);
         let t_flow = ms(t1);
@@ -401,13 +407,11 @@ fn bench_train(
     };
     let m = Model::new(&cfg, &dev);
     let inp = Inputs::new(&cfg, TRAIN_BATCH, &dev)?;
-    let mut opt = AdamW::new(
-        m.trainable(),
-        ParamsAdamW {
-            lr: 4e-4, // the paper's learning rate
-            ..Default::default()
-        },
-    )?;
+    // fram-train's optimiser: the paper's learning rates (backbone 2e-5, rest 4e-4), clipping
+    // at 1.0, and the EMA update after each step.
+    let vars = m.trainable();
+    let mut opt = Adam::new(backbone_groups(&vars, 2e-5, 4e-4), AdamConfig::default())?;
+    let mut ema = Ema::new(&vars, 0.995)?;
     let tg = Targets {
         actions: &inp.actions,
         action_mask: &inp.action_mask,
@@ -432,7 +436,8 @@ fn bench_train(
         let grads = losses.total.backward()?;
         let t_bw = ms(t1);
         let t2 = Instant::now();
-        opt.step(&grads)?;
+        opt.step(&grads, Some(1.0))?;
+        ema.update(&vars)?;
         let t_op = ms(t2);
         drop(grads);
         drop(losses);
@@ -574,7 +579,7 @@ fn main() {
             "## Batch-1 latency of one action chunk\n\n\
              Two views, cached text (random L_ℓ, e_ℓ), `encode` = `Fram::encode(obs, false)` \
              (encoder + trajectory predictor + local features), flow = `flow_steps` × \
-             `Fram::velocity` (Euler, as `Fram::sample`). Median / p90 in ms over the runs after \
+             `Fram::velocity_cached` after one `Fram::prepare_expert` (Euler, as `Fram::sample`). Median / p90 in ms over the runs after \
              warm-up; GFLOP/s from the medians.\n"
         );
         let _ = writeln!(
@@ -614,7 +619,7 @@ fn main() {
             r,
             "## Training step, batch {TRAIN_BATCH}\n\n\
              forward = `Fram::loss(…, train = true)` (batch-norm in training mode), backward = \
-             `loss.total.backward()`, optimiser = `AdamW::step` over the non-buffer variables. \
+             `loss.total.backward()`, optimiser = fram-train's `Adam::step` (two learning rates, clip 1.0) + `Ema::update`. \
              Median ms over the measured steps; the first (cold) step is the warm-up, not in the \
              medians. GFLOP/s from the FLOP estimate (backward = 2 × forward).\n"
         );

@@ -263,8 +263,13 @@ impl BatchNorm2d {
                 .as_detached_tensor()
                 .to_dtype(work)?
                 .reshape(bshape)?;
-            let inv_std = (var + self.eps)?.sqrt()?.recip()?;
-            x.broadcast_sub(&mean)?.broadcast_mul(&inv_std)?
+            // One per-channel scale and shift: two passes over x instead of four.
+            let scale = (weight * (var + self.eps)?.sqrt()?.recip()?)?;
+            let shift = (bias - (mean * &scale)?)?;
+            return x
+                .broadcast_mul(&scale)?
+                .broadcast_add(&shift)?
+                .to_dtype(in_dtype);
         };
         y.broadcast_mul(&weight)?
             .broadcast_add(&bias)?
