@@ -105,13 +105,30 @@ pub fn batch_norm_train(
 /// Minimum elements of one rayon task in the element-wise passes.
 const MIN_TASK: usize = 1 << 14;
 
-/// The elements of a contiguous f32 CPU storage under `l`.
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+/// The elements of a contiguous f32 CPU storage under `l` (shared by the CPU kernels of
+/// `model::pool` and `train::fused`).
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),
         _ => bail!("{op}: expected an f32 tensor"),
     };
     match l.contiguous_offsets().and_then(|(a, b)| data.get(a..b)) {
+        Some(d) => Ok(d),
+        None => bail!("{op}: expected a contiguous in-bounds layout, got {l:?}"),
+    }
+}
+
+/// [`f32_slice`], writable (for in-place ops).
+pub(crate) fn f32_slice_mut<'a>(
+    s: &'a mut CpuStorage,
+    l: &Layout,
+    op: &str,
+) -> Result<&'a mut [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_mut_slice(),
+        _ => bail!("{op}: expected an f32 tensor"),
+    };
+    match l.contiguous_offsets().and_then(|(a, b)| data.get_mut(a..b)) {
         Some(d) => Ok(d),
         None => bail!("{op}: expected a contiguous in-bounds layout, got {l:?}"),
     }

@@ -14,6 +14,7 @@
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::batchnorm::f32_slice as slice;
 use super::conv::dims4;
 
 /// Elements per rayon task of the element-wise ops.
@@ -21,16 +22,6 @@ const CHUNK: usize = 1 << 14;
 
 fn fast(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32
-}
-
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
-    let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
-        bail!("{op}: expected a contiguous f32 tensor");
-    };
-    match v.get(a..b) {
-        Some(d) => Ok(d),
-        None => bail!("{op}: layout out of the storage's bounds"),
-    }
 }
 
 /// ReLU; the fused op on CPU f32, candle's elsewhere.

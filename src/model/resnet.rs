@@ -504,16 +504,34 @@ mod tests {
     use candle_core::Device;
     use candle_nn::VarMap;
 
+    /// A trunk with seeded weights (candle's CPU initialisers cannot be seeded, and a finite
+    /// difference across a ReLU kink or a max-pool tie fails only for some weights): conv
+    /// weights N(0, 1/fan_in), batch-norm γ = 1 + N(0, 0.01), β = N(0, 0.01); the running
+    /// statistics keep their constant initial values.
     fn trunk(dtype: DType) -> (ResNet18Trunk, VarMap) {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, dtype, &Device::Cpu);
         let t = ResNet18Trunk::new(vb).unwrap();
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().filter(|n| !is_bn_buffer(n)).collect();
+        names.sort();
+        for name in names {
+            let var = &data[name];
+            let r = randn(var.dims(), dtype);
+            let v = match var.dims() {
+                [_, cin, kh, kw] => (r / ((cin * kh * kw) as f64).sqrt()).unwrap(),
+                _ if name.ends_with("weight") => ((r * 0.1).unwrap() + 1.0).unwrap(),
+                _ => (r * 0.1).unwrap(),
+            };
+            var.set(&v).unwrap();
+        }
+        drop(data);
         (t, vm)
     }
 
+    /// Seeded (see `test_util::randn`).
     fn randn(shape: &[usize], dtype: DType) -> Tensor {
-        Tensor::randn(0f32, 1f32, shape, &Device::Cpu)
-            .unwrap()
+        crate::model::test_util::randn(shape)
             .to_dtype(dtype)
             .unwrap()
     }
