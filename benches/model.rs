@@ -20,7 +20,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use fram::model::{
-    is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
+    trainable_vars, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
 };
 use fram::train::optim::{backbone_groups, Adam, AdamConfig, Ema};
 
@@ -256,14 +256,7 @@ impl Model {
 
     /// Trainable variables (not the batch-norm running statistics), by name.
     fn trainable(&self) -> Vec<(String, Var)> {
-        let data = self.varmap.data().lock().expect("varmap lock");
-        let mut named: Vec<(String, Var)> = data
-            .iter()
-            .filter(|(name, _)| !is_buffer(name))
-            .map(|(n, v)| (n.clone(), v.clone()))
-            .collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        named
+        trainable_vars(&self.varmap)
     }
 
     fn trainable_params(&self) -> usize {

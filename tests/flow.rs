@@ -13,7 +13,7 @@ use fram::model::init::seeded_var_builder;
 use fram::model::loss::{flow_interpolation, masked_mse};
 use fram::model::resnet::ResNet18Trunk;
 use fram::model::{
-    is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
+    trainable_vars, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
 };
 use fram::train::optim::{backbone_groups, Adam, AdamConfig, BACKBONE_PREFIX};
 
@@ -278,18 +278,6 @@ fn build(cfg: &FramConfig, seed: u64) -> (Fram, VarMap) {
     (m, vm)
 }
 
-/// Trainable vars, sorted by name.
-fn trainable(vm: &VarMap) -> Vec<(String, Var)> {
-    let data = vm.data().lock().expect("varmap");
-    let mut v: Vec<(String, Var)> = data
-        .iter()
-        .filter(|(n, _)| !is_buffer(n))
-        .map(|(n, v)| (n.clone(), v.clone()))
-        .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
-
 /// The model's L_FM is the MSE of its velocity at the library's A_τ against the library's target
 /// (so the model trains on the convention the oracle tests pin down). Catches an interpolation or
 /// target in `Fram::loss` that differs from `flow_interpolation`.
@@ -377,7 +365,7 @@ fn overfit_two_samples_sampled_chunks_match_targets() {
     };
     let a1 = rep(&base.actions);
     let mask = Tensor::ones((n, h), DType::F32, &CPU).expect("mask");
-    let vars: Vec<(String, Var)> = trainable(&vm)
+    let vars: Vec<(String, Var)> = trainable_vars(&vm)
         .into_iter()
         .filter(|(name, _)| name.starts_with("expert."))
         .collect();
@@ -612,7 +600,7 @@ fn backbone_group_is_exactly_the_resnet_trunk() {
     for variant in [Variant::Fram, Variant::MinusTraj] {
         let cfg = FramConfig::tiny(variant);
         let (_m, vm) = build(&cfg, 23);
-        let vars = trainable(&vm);
+        let vars = trainable_vars(&vm);
         let groups = backbone_groups(&vars, 2e-5, 4e-4);
         assert_eq!(groups.len(), 2);
         let names = |g: usize| -> BTreeSet<String> {

@@ -282,6 +282,15 @@ class Expert:
                     best = (key, c)
         return best[1]
 
+    def _pick_side(self, cands, z):
+        """The grasp side to take from `cands`, [(side, site xy)] in order of preference, each
+        side's first element the closing axis: the first not yet tried (all, if every one was)
+        whose fingers and hand are clear at height z, else the least blocked."""
+        order = [c for c in cands if c[0] not in self.tried] or cands
+        scored = [(self._blocked(p, z, side[0]), i, side) for i, (side, p) in enumerate(order)]
+        clear = [t for t in scored if t[0] <= 0.0]
+        return (clear[0] if clear else min(scored, key=lambda t: (t[0], t[1])))[2]
+
     def grasp_point(self, side=None):
         lo, hi = self.obj_extent()
         centre = self.obj_pos()
@@ -308,12 +317,7 @@ class Expert:
                         cands.append(((axis, sg), p, dmin))
                 y_c = sorted(cands[:2], key=lambda c: -c[2])
                 x_c = sorted(cands[2:], key=lambda c: -c[2])
-                order = [c for c in y_c + x_c if c[0] not in self.tried]
-                if not order:
-                    order = y_c + x_c
-                scored = [(self._blocked(c[1], z, c[0][0]), i, c) for i, c in enumerate(order)]
-                clear = [t for t in scored if t[0] <= 0.0]
-                side = (clear[0] if clear else min(scored, key=lambda t: (t[0], t[1])))[2][0]
+                side = self._pick_side([(c[0], c[1]) for c in y_c + x_c], z)
             axis, sg = side
             w = width_y if axis == 1 else width_x
             self.side = side
@@ -332,22 +336,18 @@ class Expert:
             z = max(lo[2] + 0.014, min(hi[2] - 0.025, lo[2] + 0.55 * height) - self.depth)
             if side is None:
                 first = 1 if width_y <= width_x or width_y <= GRIPPER_OPEN_WIDTH - 0.01 else 0
-                order = []
+                cands = []
                 for axis in (first, 1 - first):
                     w_close, w_long = (width_y, width_x) if axis == 1 else (width_x, width_y)
                     if axis != first and w_close > GRIPPER_OPEN_WIDTH - 0.01:
                         continue
                     reach = max(0.0, w_long / 2 - 0.015)
                     for off in (0.0, reach / 2, -reach / 2, reach, -reach) if reach > 0.005 else (0.0,):
-                        order.append((axis, round(off, 4)))
-                order = [c for c in order if c not in self.tried] or order
-                scored = []
-                for i, (axis, off) in enumerate(order):
-                    p = xy.copy()
-                    p[1 - axis] += off
-                    scored.append((self._blocked(p, z, axis), i, (axis, off)))
-                clear = [t for t in scored if t[0] <= 0.0]
-                side = (clear[0] if clear else min(scored, key=lambda t: (t[0], t[1])))[2]
+                        off = round(off, 4)
+                        p = xy.copy()
+                        p[1 - axis] += off
+                        cands.append(((axis, off), p))
+                side = self._pick_side(cands, z)
             axis, off = side
             self.side = side
             xy = xy.copy()

@@ -371,8 +371,6 @@ pub struct ExpertCache {
     kv: Vec<Option<(Tensor, Tensor)>>,
 }
 
-impl ActionExpert {}
-
 /// The whole FRAM policy (trainable parts; the frozen text encoder lives outside).
 pub struct Fram {
     cfg: FramConfig,

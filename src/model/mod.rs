@@ -24,9 +24,23 @@ pub use fram::{
     Targets,
 };
 
+use candle_core::Var;
 use candle_nn::VarMap;
 
 pub use resnet::is_bn_buffer as is_buffer;
+
+/// The trainable variables of `varmap` (everything but the batch-norm buffers), sorted by name:
+/// what the optimiser, the EMA and the parameter counts take.
+pub fn trainable_vars(varmap: &VarMap) -> Vec<(String, Var)> {
+    let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut v: Vec<(String, Var)> = data
+        .iter()
+        .filter(|(n, _)| !is_buffer(n))
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
 
 /// Trainable parameters per module group (name prefix up to `depth` components), sorted by name,
 /// excluding buffers.

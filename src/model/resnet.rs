@@ -244,25 +244,9 @@ impl BatchNorm2d {
         let bshape = (1, c, 1, 1);
         let weight = self.weight.to_dtype(work)?.reshape(bshape)?;
         let bias = self.bias.to_dtype(work)?.reshape(bshape)?;
-        let y = if train {
-            let n = b * h * w;
-            let mean = x.mean_keepdim((0, 2, 3))?;
-            let centred = x.broadcast_sub(&mean)?;
-            let var = centred.sqr()?.mean_keepdim((0, 2, 3))?;
-            let inv_std = (var.clone() + self.eps)?.sqrt()?.recip()?;
-            self.update_running_stats(&mean, &var, n)?;
-            centred.broadcast_mul(&inv_std)?
-        } else {
-            let mean = self
-                .running_mean
-                .as_detached_tensor()
-                .to_dtype(work)?
-                .reshape(bshape)?;
-            let var = self
-                .running_var
-                .as_detached_tensor()
-                .to_dtype(work)?
-                .reshape(bshape)?;
+        if !train {
+            let stat = |v: &Var| v.as_detached_tensor().to_dtype(work)?.reshape(bshape);
+            let (mean, var) = (stat(&self.running_mean)?, stat(&self.running_var)?);
             // One per-channel scale and shift: two passes over x instead of four.
             let scale = (weight * (var + self.eps)?.sqrt()?.recip()?)?;
             let shift = (bias - (mean * &scale)?)?;
@@ -270,8 +254,15 @@ impl BatchNorm2d {
                 .broadcast_mul(&scale)?
                 .broadcast_add(&shift)?
                 .to_dtype(in_dtype);
-        };
-        y.broadcast_mul(&weight)?
+        }
+        let mean = x.mean_keepdim((0, 2, 3))?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim((0, 2, 3))?;
+        let inv_std = (var.clone() + self.eps)?.sqrt()?.recip()?;
+        self.update_running_stats(&mean, &var, b * h * w)?;
+        centred
+            .broadcast_mul(&inv_std)?
+            .broadcast_mul(&weight)?
             .broadcast_add(&bias)?
             .to_dtype(in_dtype)
     }
@@ -504,28 +495,13 @@ mod tests {
     use candle_core::Device;
     use candle_nn::VarMap;
 
-    /// A trunk with seeded weights (candle's CPU initialisers cannot be seeded, and a finite
-    /// difference across a ReLU kink or a max-pool tie fails only for some weights): conv
-    /// weights N(0, 1/fan_in), batch-norm γ = 1 + N(0, 0.01), β = N(0, 0.01); the running
-    /// statistics keep their constant initial values.
+    /// A trunk with seeded weights (`init::seeded_var_builder`: candle's CPU initialisers cannot
+    /// be seeded, and a finite difference across a ReLU kink or a max-pool tie fails only for
+    /// some weights).
     fn trunk(dtype: DType) -> (ResNet18Trunk, VarMap) {
         let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, dtype, &Device::Cpu);
+        let vb = crate::model::init::seeded_var_builder(&vm, 18, dtype, &Device::Cpu);
         let t = ResNet18Trunk::new(vb).unwrap();
-        let data = vm.data().lock().unwrap();
-        let mut names: Vec<&String> = data.keys().filter(|n| !is_bn_buffer(n)).collect();
-        names.sort();
-        for name in names {
-            let var = &data[name];
-            let r = randn(var.dims(), dtype);
-            let v = match var.dims() {
-                [_, cin, kh, kw] => (r / ((cin * kh * kw) as f64).sqrt()).unwrap(),
-                _ if name.ends_with("weight") => ((r * 0.1).unwrap() + 1.0).unwrap(),
-                _ => (r * 0.1).unwrap(),
-            };
-            var.set(&v).unwrap();
-        }
-        drop(data);
         (t, vm)
     }
 

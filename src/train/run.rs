@@ -29,7 +29,7 @@ use crate::data::dataset::{Dataset, DatasetError, Expect, SampleRef};
 use crate::model::checkpoint::{self, CheckpointMeta};
 use crate::model::siglip_text::TextEncoder;
 use crate::model::toy_text::SplitMix64;
-use crate::model::{is_buffer, FlowNoise, Fram, LossWeights, Observation, Targets};
+use crate::model::{trainable_vars, FlowNoise, Fram, LossWeights, Observation, Targets};
 use crate::policy::{build_from_file, PolicyError};
 use crate::train::config::ConfigFile;
 use crate::train::optim::{Adam, AdamConfig, Ema};
@@ -199,13 +199,6 @@ fn step_samples(ds: &Dataset, seed: u64, step: u64, batch: usize) -> (Vec<Sample
     (out, start / n)
 }
 
-/// [`all_vars`] without the batch-norm buffers.
-fn trainable(varmap: &VarMap) -> Vec<(String, Var)> {
-    let mut v = all_vars(varmap);
-    v.retain(|(n, _)| !is_buffer(n));
-    v
-}
-
 /// Every variable, sorted by name.
 fn all_vars(varmap: &VarMap) -> Vec<(String, Var)> {
     let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
@@ -275,7 +268,7 @@ fn save_checkpoint(
     sync_file(&tp)?;
     write_json(&tmp.join("train.json"), state)?;
     // model.safetensors: EMA weights (+ current buffers), loadable for inference.
-    let vars = trainable(c.varmap);
+    let vars = trainable_vars(c.varmap);
     c.ema.swap(&vars)?;
     let meta = CheckpointMeta {
         format: checkpoint::FORMAT.into(),
@@ -430,7 +423,7 @@ pub fn run(
         (true, crate::train::config::Precision::Bf16) => model.with_compute_dtype(DType::BF16)?,
         _ => model,
     };
-    let vars = trainable(&varmap);
+    let vars = trainable_vars(&varmap);
     let mut opt = Adam::new(
         crate::train::optim::backbone_groups(&vars, tc.backbone_lr, tc.lr),
         AdamConfig::default(),
