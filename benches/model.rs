@@ -10,10 +10,11 @@
 //! `paper/train224`, `paper/train128`, `tiny/latency`, `tiny/train64`, `tiny/train128`), e.g.
 //! `cargo bench --bench model -- train` runs only the training steps; no argument runs all.
 //!
-//! Environment effects are measured by launching the process twice (they must be set before
-//! the process starts), e.g.
-//! `MALLOC_MMAP_THRESHOLD_=4000000000 MALLOC_TRIM_THRESHOLD_=4000000000 cargo bench --bench model -- train`
-//! and `RAYON_NUM_THREADS=1 cargo bench --bench model -- latency`.
+//! The bench keeps freed memory in the heap as the binaries do ([`fram::model::heap`]); setting
+//! any glibc `MALLOC_*_` tunable turns that off. Environment effects are measured by launching
+//! the process twice (they must be set before the process starts), e.g.
+//! `MALLOC_MMAP_THRESHOLD_=131072 cargo bench --bench model -- train` (glibc's default heap) and
+//! `RAYON_NUM_THREADS=1 cargo bench --bench model -- latency`.
 use std::fmt::Write as _;
 use std::time::Instant;
 
@@ -493,6 +494,7 @@ fn gflops(flops: f64, ms: f64) -> f64 {
 }
 
 fn main() {
+    let heap_kept = fram::model::heap::keep_freed_memory();
     let filters: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| !a.starts_with("--"))
@@ -502,8 +504,7 @@ fn main() {
     let tiny = FramConfig::tiny(Variant::Fram);
 
     let env_of = |k: &str| std::env::var(k).ok();
-    let malloc =
-        env_of("MALLOC_MMAP_THRESHOLD_").is_some() || env_of("MALLOC_TRIM_THRESHOLD_").is_some();
+    let malloc = !heap_kept;
     let rayon_env = env_of("RAYON_NUM_THREADS");
     let load_start = loadavg();
     let sgemm_start = calib_sgemm();
@@ -539,13 +540,16 @@ fn main() {
     let _ = writeln!(r, "# FRAM model benchmark (CPU, f32, random weights)\n");
     let _ = writeln!(
         r,
-        "{} · {} candle threads (rayon pool {}) · `RAYON_NUM_THREADS`={} · glibc `MALLOC_MMAP_THRESHOLD_`={} `MALLOC_TRIM_THRESHOLD_`={}  ",
+        "{} · {} candle threads (rayon pool {}) · `RAYON_NUM_THREADS`={} · heap: {}  ",
         cpu_model(),
         threads,
         rayon::current_num_threads(),
         rayon_env.as_deref().unwrap_or("unset"),
-        env_of("MALLOC_MMAP_THRESHOLD_").as_deref().unwrap_or("unset"),
-        env_of("MALLOC_TRIM_THRESHOLD_").as_deref().unwrap_or("unset"),
+        if heap_kept {
+            "freed memory kept for reuse (fram::model::heap)"
+        } else {
+            "glibc's own settings (a `MALLOC_*_` tunable is set, or not glibc)"
+        },
     );
     let _ = writeln!(
         r,

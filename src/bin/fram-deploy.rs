@@ -92,6 +92,8 @@ struct SimArgs {
 }
 
 fn main() -> ExitCode {
+    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
+    fram::model::heap::keep_freed_memory();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::SimController(a)) => run_sim(a),

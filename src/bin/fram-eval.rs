@@ -201,6 +201,8 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
+    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
+    fram::model::heap::keep_freed_memory();
     fram::data::disable_hdf5_file_locking();
     let cli = Cli::parse();
     let r = match cli.cmd {

@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod conv;
 pub mod fram;
+pub mod heap;
 pub mod hub;
 pub mod init;
 pub mod layers;

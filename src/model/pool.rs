@@ -5,13 +5,20 @@
 //! * [`relu`]: `y = max(x, 0)`; `dx = dy · [y > 0]`, torch's convention (no gradient at 0;
 //!   candle's `relu` passes it at exactly 0).
 //! * [`max_pool2d`]: a k×k window with stride and implicit −∞ padding, floor mode, equal to
-//!   `torch.nn.MaxPool2d(k, stride, padding)`; the backward gives each output's gradient to the
-//!   first maximum of its window in row-major order (torch's choice on ties) and sums where
-//!   windows overlap.
+//!   `torch.nn.MaxPool2d(k, stride, padding)`, as column maxima over each output row's input
+//!   rows and then window maxima; the backward gives each output's gradient to the first input
+//!   of its window (row-major) equal to the pooled value, i.e. the first maximum (torch's choice
+//!   on ties), and sums where windows overlap.
+//!
+//! The inner loops are branch-free (`max`, a bit mask): with activations of random sign a
+//! compare-and-branch mispredicts half the time, and the ReLU backward ran 5× slower than its
+//! forward that way.
 //!
 //! Planes (one image channel each) are spread over the rayon threads. Other devices and dtypes
 //! use candle's ops ([`relu`]) or [`super::resnet::max_pool2d_padded`].
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 use super::batchnorm::f32_slice as slice;
@@ -81,8 +88,11 @@ impl CustomOp2 for ReluBwd {
         dx.par_chunks_mut(CHUNK)
             .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
             .for_each(|(dx, (y, dy))| {
+                // Branch-free (a mask on the bits): with the signs of `y` at random, a branch here
+                // mispredicts half the time and ran 5× slower than the forward.
                 for ((dx, y), dy) in dx.iter_mut().zip(y).zip(dy) {
-                    *dx = if *y > 0.0 { *dy } else { 0.0 };
+                    let keep = u32::from(*y > 0.0).wrapping_neg();
+                    *dx = f32::from_bits(dy.to_bits() & keep);
                 }
             });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
@@ -120,19 +130,64 @@ impl Pool {
     }
 
     /// Index (within the plane) and value of the first maximum of output (oy, ox)'s window.
-    fn argmax(&self, p: &[f32], h: usize, w: usize, oy: usize, ox: usize) -> (usize, f32) {
-        let mut best = (usize::MAX, f32::NEG_INFINITY);
-        for y in self.window(oy, h) {
-            for x in self.window(ox, w) {
-                let v = p[y * w + x];
-                if v > best.1 || best.0 == usize::MAX {
-                    best = (y * w + x, v);
+    /// The input windows of every output position along one axis.
+    fn windows(&self, out: usize, len: usize) -> Vec<std::ops::Range<usize>> {
+        (0..out).map(|o| self.window(o, len)).collect()
+    }
+
+    /// Max-pools one `h×w` plane into `y` (`ho×wo`): the column maxima of each output row's
+    /// input rows first (`vmax`, one pass over the plane), then the maxima of their windows.
+    fn plane(&self, x: &[f32], w: usize, rows: &[Win], cols: &[Win], y: &mut [f32]) {
+        let mut vmax = vec![f32::NEG_INFINITY; w];
+        for (yrow, r) in y.chunks_exact_mut(cols.len()).zip(rows) {
+            vmax.fill(f32::NEG_INFINITY);
+            for iy in r.clone() {
+                // `max`, not a comparison and a branch: branch-free, vectorised (NaNs are
+                // skipped, as by the window scan of the primitive pool).
+                for (m, v) in vmax.iter_mut().zip(&x[iy * w..(iy + 1) * w]) {
+                    *m = m.max(*v);
                 }
             }
+            for (o, c) in yrow.iter_mut().zip(cols) {
+                *o = vmax[c.clone()]
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+            }
         }
-        best
+    }
+
+    /// Gives each output gradient of one plane to the first input (row-major) of its window that
+    /// equals the output, summing where windows overlap. `dx` must be zero on entry.
+    #[allow(clippy::too_many_arguments)]
+    fn plane_bwd(
+        &self,
+        x: &[f32],
+        w: usize,
+        y: &[f32],
+        dy: &[f32],
+        rows: &[Win],
+        cols: &[Win],
+        dx: &mut [f32],
+    ) {
+        let wo = cols.len();
+        for (oy, r) in rows.iter().enumerate() {
+            for (ox, c) in cols.iter().enumerate() {
+                let (m, g) = (y[oy * wo + ox], dy[oy * wo + ox]);
+                let at = r.clone().find_map(|iy| {
+                    x[iy * w + c.start..iy * w + c.end]
+                        .iter()
+                        .position(|&v| v == m)
+                        .map(|ix| iy * w + c.start + ix)
+                });
+                // A window with no match (NaNs only) gives its gradient to its first input.
+                dx[at.unwrap_or(r.start * w + c.start)] += g;
+            }
+        }
     }
 }
+
+/// An input window along one axis.
+type Win = std::ops::Range<usize>;
 
 /// `torch.nn.MaxPool2d(kernel, stride, padding)` on `(B, C, H, W)`; the fused op on CPU f32,
 /// [`super::resnet::max_pool2d_padded`] elsewhere.
@@ -164,21 +219,17 @@ impl CustomOp1 for MaxPool {
         let (ho, wo) = (self.0.out(h)?, self.0.out(w)?);
         let mut y = vec![0f32; b * c * ho * wo];
         if ho * wo > 0 {
+            let (rows, cols) = (self.0.windows(ho, h), self.0.windows(wo, w));
             y.par_chunks_mut(ho * wo)
                 .zip(x.par_chunks(h * w))
-                .for_each(|(yp, xp)| {
-                    for oy in 0..ho {
-                        for ox in 0..wo {
-                            yp[oy * wo + ox] = self.0.argmax(xp, h, w, oy, ox).1;
-                        }
-                    }
-                });
+                .for_each(|(yp, xp)| self.0.plane(xp, w, &rows, &cols, yp));
         }
         Ok((CpuStorage::F32(y), Shape::from((b, c, ho, wo))))
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(arg.apply_op2_no_bwd(
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op3_no_bwd(
+            res,
             &grad.contiguous()?,
             &MaxPoolBwd(self.0),
         )?))
@@ -188,36 +239,41 @@ impl CustomOp1 for MaxPool {
 /// `(x, dy) → dx`: each output's gradient added at its window's first maximum.
 struct MaxPoolBwd(Pool);
 
-impl CustomOp2 for MaxPoolBwd {
+impl CustomOp3 for MaxPoolBwd {
     fn name(&self) -> &'static str {
         "fram-max-pool-bwd"
     }
 
+    /// `(x, y, dy) → dx`: the input, the pooled output (the maxima to look for) and its gradient.
     fn cpu_fwd(
         &self,
         s1: &CpuStorage,
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (b, c, h, w) = dims4(l1, op)?;
         let (ho, wo) = (self.0.out(h)?, self.0.out(w)?);
-        if dims4(l2, op)? != (b, c, ho, wo) {
-            bail!("{op}: gradient {:?} for input {:?}", l2.dims(), l1.dims());
+        if dims4(l2, op)? != (b, c, ho, wo) || dims4(l3, op)? != (b, c, ho, wo) {
+            bail!(
+                "{op}: output {:?} and gradient {:?} for input {:?}",
+                l2.dims(),
+                l3.dims(),
+                l1.dims()
+            );
         }
-        let (x, dy) = (slice(s1, l1, op)?, slice(s2, l2, op)?);
+        let (x, y, dy) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
         let mut dx = vec![0f32; x.len()];
         if ho * wo > 0 {
+            let (rows, cols) = (self.0.windows(ho, h), self.0.windows(wo, w));
             dx.par_chunks_mut(h * w)
-                .zip(x.par_chunks(h * w).zip(dy.par_chunks(ho * wo)))
-                .for_each(|(dxp, (xp, dyp))| {
-                    for oy in 0..ho {
-                        for ox in 0..wo {
-                            let (i, _) = self.0.argmax(xp, h, w, oy, ox);
-                            dxp[i] += dyp[oy * wo + ox];
-                        }
-                    }
+                .zip(x.par_chunks(h * w))
+                .zip(y.par_chunks(ho * wo).zip(dy.par_chunks(ho * wo)))
+                .for_each(|((dxp, xp), (yp, dyp))| {
+                    self.0.plane_bwd(xp, w, yp, dyp, &rows, &cols, dxp)
                 });
         }
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
@@ -332,5 +388,62 @@ mod tests {
             .to_vec1::<f32>()
             .expect("vec");
         assert_eq!(g, [1.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn max_pool_with_many_ties_matches_a_first_argmax_scan() {
+        // Values from {0, 1, 2} make most windows tie; the stem's 3×3/2/1 windows overlap.
+        // Reference: a scalar scan per output that keeps the first strict maximum (torch).
+        let (b, c, h, w, k, s, p) = (2, 3, 11, 9, 3, 2, 1);
+        let x: Vec<f32> = (0..b * c * h * w)
+            .map(|i| ((i * 7 + i / 5) % 3) as f32)
+            .collect();
+        let xv = Var::from_tensor(
+            &Tensor::from_vec(x.clone(), (b, c, h, w), &Device::Cpu).expect("tensor"),
+        )
+        .expect("var");
+        let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+        let dy: Vec<f32> = (0..b * c * ho * wo).map(|i| 1.0 + i as f32).collect();
+        let dyt = Tensor::from_vec(dy.clone(), (b, c, ho, wo), &Device::Cpu).expect("dy");
+        let y = max_pool2d(xv.as_tensor(), k, s, p).expect("pool");
+        let g = (&y * &dyt)
+            .expect("mul")
+            .sum_all()
+            .expect("sum")
+            .backward()
+            .expect("bwd");
+        let got = g
+            .get(xv.as_tensor())
+            .expect("grad")
+            .flatten_all()
+            .expect("flat")
+            .to_vec1::<f32>()
+            .expect("vec");
+        let yv = y
+            .flatten_all()
+            .expect("flat")
+            .to_vec1::<f32>()
+            .expect("vec");
+        let mut want = vec![0f32; x.len()];
+        for plane in 0..b * c {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut best: Option<(usize, f32)> = None;
+                    for iy in (oy * s).saturating_sub(p)..(oy * s + k - p).min(h) {
+                        for ix in (ox * s).saturating_sub(p)..(ox * s + k - p).min(w) {
+                            let i = plane * h * w + iy * w + ix;
+                            if best.is_none_or(|(_, v)| x[i] > v) {
+                                best = Some((i, x[i]));
+                            }
+                        }
+                    }
+                    let (i, v) = best.expect("window");
+                    let o = plane * ho * wo + oy * wo + ox;
+                    assert_eq!(yv[o], v, "value at output {o}");
+                    want[i] += dy[o];
+                }
+            }
+        }
+        assert_eq!(got, want);
     }
 }
