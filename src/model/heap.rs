@@ -7,8 +7,8 @@
 //! stem activation alone is 51 MB), so nearly every tensor write starts with a page fault per
 //! 4 KiB page plus a TLB shoot-down on the way back. On the 2-core machine of the README's
 //! performance table that was 16 % of the paper-preset training step (perf), and keeping the
-//! memory in the heap made the step 12 % faster (three interleaved runs each: 2.55–2.82 s →
-//! 2.21–2.50 s) for 6 % more peak memory (1.59 → 1.69 GB).
+//! memory in the heap made the step 14 % faster (three interleaved runs each, off and on:
+//! 2.29–2.44 s → 2.00–2.05 s) for 6 % more peak memory (1.59 → 1.69 GB).
 //!
 //! With glibc on Linux, [`keep_freed_memory`] sets `M_MMAP_MAX = 0` (every block from the
 //! heap, reused after a `free`) and `M_TRIM_THRESHOLD` to the largest value `mallopt` takes
