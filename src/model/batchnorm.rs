@@ -1,7 +1,7 @@
 //! Fused train-mode batch normalisation (CPU f32) as candle custom ops.
 //!
-//! This module owns [`batch_norm_train`], the train-mode forward of
-//! [`crate::model::resnet::BatchNorm2d`] for NCHW f32 tensors on the CPU:
+//! This module owns [`batch_norm_train`] (and [`batch_norm_train_relu`]), the train-mode
+//! forward of [`crate::model::resnet::BatchNorm2d`] for NCHW f32 tensors on the CPU:
 //! `y = γ · (x − μ) / √(σ² + ε) + β` with the batch mean `μ` and the biased variance `σ²` of
 //! each channel over `(B, H, W)`.
 //!
@@ -17,6 +17,14 @@
 //!   ([`BnTrainBwd`]): one pass for the two sums, one for `dx`. A gradient that nothing needs
 //!   (`x` of an untracked input, a frozen `γ` or `β`) is not computed. The gradients are
 //!   returned detached (no second-order gradients through this op).
+//!
+//! * With a ReLU ([`batch_norm_train_relu`], the ResNet's `relu(bn(·))`): the forward clamps in
+//!   the same pass, and the backward masks `dy` by `y > 0` inside both of its passes (it reads
+//!   the forward's output for that), so the pair is one graph node and one pass each way.
+//! * With a residual and a ReLU ([`batch_norm_train_add_relu`], a basic block's
+//!   `relu(bn2(·) + identity)`): one op over `(x, [γ; β], skip)`; its backward masks `dy` once,
+//!   which is also the residual's gradient. Three graph nodes (and their gradient
+//!   accumulations in candle's backprop, a zeros tensor and an add each) become one.
 //!
 //! The planes of the batch are spread over the rayon threads (per channel for the sums, in runs
 //! of planes for the element-wise passes).
@@ -58,6 +66,68 @@ pub fn batch_norm_train(
     bias: &Tensor,
     eps: f64,
 ) -> Result<BatchNormTrain> {
+    batch_norm_train_with(x, weight, bias, eps, false)
+}
+
+/// [`batch_norm_train`] followed by a ReLU in the same op: `y = max(0, BN(x))`, with the
+/// backward masked by `y > 0` (torch's convention at 0, as [`super::pool::relu`]). One graph
+/// node and one pass each way instead of two.
+pub fn batch_norm_train_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+) -> Result<BatchNormTrain> {
+    batch_norm_train_with(x, weight, bias, eps, true)
+}
+
+/// `max(0, BN(x) + skip)`, the end of a ResNet basic block, as one op: [`batch_norm_train`]
+/// of `x`, plus the residual `skip` (same shape), then a ReLU. The backward masks `dy` by
+/// `y > 0` once; that is also the residual's gradient. Bit for bit `relu(bn(x) + skip)`.
+pub fn batch_norm_train_add_relu(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    skip: &Tensor,
+    eps: f64,
+) -> Result<BatchNormTrain> {
+    if skip.dims() != x.dims() || skip.dtype() != DType::F32 || !skip.device().is_cpu() {
+        bail!(
+            "fused batch-norm: residual {:?} {:?} on {:?} for input {:?}",
+            skip.shape(),
+            skip.dtype(),
+            skip.device(),
+            x.shape()
+        );
+    }
+    batch_norm_train_tail(x, weight, bias, eps, Tail::AddRelu(skip))
+}
+
+fn batch_norm_train_with(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+    relu: bool,
+) -> Result<BatchNormTrain> {
+    let tail = if relu { Tail::Relu } else { Tail::None };
+    batch_norm_train_tail(x, weight, bias, eps, tail)
+}
+
+/// What follows the normalisation inside the op.
+enum Tail<'a> {
+    None,
+    Relu,
+    AddRelu(&'a Tensor),
+}
+
+fn batch_norm_train_tail(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+    tail: Tail,
+) -> Result<BatchNormTrain> {
     if !is_supported(x, weight, bias) {
         bail!(
             "fused batch-norm: needs rank-4 CPU f32 tensors, got x {:?} {:?} on {:?}, γ {:?}, β {:?}",
@@ -90,11 +160,23 @@ pub fn batch_norm_train(
         .iter()
         .map(|v| (1.0 / (*v as f64 + eps).sqrt()) as f32)
         .collect();
-    let op = BnTrainF32 {
-        mean: rows[0].clone(),
-        inv_std,
+    let y = match tail {
+        Tail::AddRelu(skip) => {
+            let op = BnTrainAddRelu {
+                mean: rows[0].clone(),
+                inv_std,
+            };
+            x.apply_op3(&Tensor::cat(&[&weight, &bias], 0)?, &skip.contiguous()?, op)?
+        }
+        t => {
+            let op = BnTrainF32 {
+                mean: rows[0].clone(),
+                inv_std,
+                relu: matches!(t, Tail::Relu),
+            };
+            x.apply_op3(&weight, &bias, op)?
+        }
     };
-    let y = x.apply_op3(&weight, &bias, op)?;
     Ok(BatchNormTrain {
         y,
         mean: stats.get(0)?,
@@ -152,35 +234,49 @@ fn sum_map(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     acc.iter().map(|a| *a as f64).sum::<f64>() + tail
 }
 
-/// `(Σ dy, Σ dy · (x − m))` over a plane, like [`sum_map`].
-fn sum_dy_dyx(dy: &[f32], x: &[f32], m: f32) -> (f64, f64) {
+/// `(Σ dy, Σ dy · (x − m))` over a plane, like [`sum_map`]; with `mask`, `dy` counts only where
+/// `mask > 0`.
+fn sum_dy_dyx(dy: &[f32], x: &[f32], mask: Option<&[f32]>, m: f32) -> (f64, f64) {
     let (mut a, mut q) = ([0f32; 8], [0f32; 8]);
     let mut dys = dy.chunks_exact(8);
     let mut xs = x.chunks_exact(8);
-    for (d8, x8) in (&mut dys).zip(&mut xs) {
-        for (((a, q), d), v) in a.iter_mut().zip(q.iter_mut()).zip(d8).zip(x8) {
-            *a += *d;
-            *q += *d * (*v - m);
+    let mut ms = mask.unwrap_or(x).chunks_exact(8);
+    let on = mask.is_some();
+    for ((d8, x8), m8) in (&mut dys).zip(&mut xs).zip(&mut ms) {
+        for ((((a, q), d), v), y) in a.iter_mut().zip(q.iter_mut()).zip(d8).zip(x8).zip(m8) {
+            let d = if on { masked(*d, *y) } else { *d };
+            *a += d;
+            *q += d * (*v - m);
         }
     }
     let mut sa: f64 = a.iter().map(|v| *v as f64).sum();
     let mut sq: f64 = q.iter().map(|v| *v as f64).sum();
-    for (d, v) in dys.remainder().iter().zip(xs.remainder()) {
-        sa += *d as f64;
-        sq += (*d * (*v - m)) as f64;
+    for ((d, v), y) in dys
+        .remainder()
+        .iter()
+        .zip(xs.remainder())
+        .zip(ms.remainder())
+    {
+        let d = if on { masked(*d, *y) } else { *d };
+        sa += d as f64;
+        sq += (d * (*v - m)) as f64;
     }
     (sa, sq)
 }
 
 /// `out[i] = a[ci] · u[i] + b[ci] · v[i] + k[ci]` where `ci` is the channel of element `i`
-/// (`B·C` planes of `hw` values); `v` may be `None` (no `b` term). Runs on the rayon threads in
-/// runs of whole planes.
+/// (`B·C` planes of `hw` values); `v` may be `None` (no `b` term). With `mask`, `u[i]` counts
+/// only where `mask[i] > 0` (the ReLU backward); with `relu`, `out[i]` is clamped at 0. Runs on
+/// the rayon threads in runs of whole planes.
+#[allow(clippy::too_many_arguments)]
 fn per_channel_affine(
     out: &mut [f32],
     c: usize,
     hw: usize,
     u: &[f32],
     v: Option<&[f32]>,
+    mask: Option<&[f32]>,
+    relu: bool,
     coef: &[[f32; 3]],
 ) {
     let per_task = MIN_TASK.div_ceil(hw).max(1);
@@ -191,14 +287,25 @@ fn per_channel_affine(
                 let p = t * per_task + j;
                 let [a, b, k] = coef[p % c];
                 let us = &u[p * hw..(p + 1) * hw];
-                match v {
-                    Some(v) => {
+                match (v, mask) {
+                    (Some(v), Some(m)) => {
+                        let (vs, ms) = (&v[p * hw..(p + 1) * hw], &m[p * hw..(p + 1) * hw]);
+                        for (((o, u), v), m) in o.iter_mut().zip(us).zip(vs).zip(ms) {
+                            *o = a * masked(*u, *m) + b * *v + k;
+                        }
+                    }
+                    (Some(v), None) => {
                         let vs = &v[p * hw..(p + 1) * hw];
                         for ((o, u), v) in o.iter_mut().zip(us).zip(vs) {
                             *o = a * *u + b * *v + k;
                         }
                     }
-                    None => {
+                    (None, _) if relu => {
+                        for (o, u) in o.iter_mut().zip(us) {
+                            *o = (a * *u + k).max(0.0);
+                        }
+                    }
+                    (None, _) => {
                         for (o, u) in o.iter_mut().zip(us) {
                             *o = a * *u + k;
                         }
@@ -206,6 +313,13 @@ fn per_channel_affine(
                 }
             }
         });
+}
+
+/// `d` where `y > 0`, else 0, without a branch (a bit mask: activations of random sign would
+/// make a branch mispredict half the time).
+#[inline(always)]
+fn masked(d: f32, y: f32) -> f32 {
+    f32::from_bits(d.to_bits() & u32::from(y > 0.0).wrapping_neg())
 }
 
 /// Per-channel batch mean and biased variance of `x` `(B, C, H, W)` as a `(2, C)` tensor
@@ -254,6 +368,8 @@ impl CustomOp1 for BatchStats {
 struct BnTrainF32 {
     mean: Vec<f32>,
     inv_std: Vec<f32>,
+    /// A ReLU after the normalisation ([`batch_norm_train_relu`]).
+    relu: bool,
 }
 
 impl BnTrainF32 {
@@ -303,7 +419,7 @@ impl CustomOp3 for BnTrainF32 {
             })
             .collect();
         let mut y = vec![0f32; x.len()];
-        per_channel_affine(&mut y, c, h * w, x, None, &coef);
+        per_channel_affine(&mut y, c, h * w, x, None, None, self.relu, &coef);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -312,7 +428,7 @@ impl CustomOp3 for BnTrainF32 {
         x: &Tensor,
         weight: &Tensor,
         bias: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (need_dx, need_dg, need_db) = (x.track_op(), weight.track_op(), bias.track_op());
@@ -320,13 +436,17 @@ impl CustomOp3 for BnTrainF32 {
             return Ok((None, None, None));
         }
         let dy = grad.contiguous()?;
+        // The third input is the output `y` whose sign masks `dy` after a ReLU; without one it
+        // is not read (`dy` stands in).
         let packed = x.apply_op3_no_bwd(
             &dy,
-            weight,
+            if self.relu { res } else { &dy },
             &BnTrainBwd {
                 mean: self.mean.clone(),
                 inv_std: self.inv_std.clone(),
+                gamma: weight.to_dtype(DType::F32)?.to_vec1::<f32>()?,
                 dx: need_dx,
+                relu: self.relu,
             },
         )?;
         let c = self.mean.len();
@@ -350,14 +470,119 @@ impl CustomOp3 for BnTrainF32 {
     }
 }
 
-/// The gradients `(x, dy, γ) → [dx (B·C·H·W, when asked for), dγ (C), dβ (C)]`, flat. Not
-/// differentiable.
+/// The forward `(x, [γ; β], skip) → max(0, BN(x) + skip)` ([`batch_norm_train_add_relu`]),
+/// with the batch statistics computed beforehand by [`BatchStats`].
+#[derive(Debug, Clone)]
+struct BnTrainAddRelu {
+    mean: Vec<f32>,
+    inv_std: Vec<f32>,
+}
+
+impl CustomOp3 for BnTrainAddRelu {
+    fn name(&self) -> &'static str {
+        "fram-batch-norm-train-add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (_, c, h, w) = dims4(l1, op)?;
+        let x = f32_slice(s1, l1, op)?;
+        let gb = f32_slice(s2, l2, op)?;
+        let skip = f32_slice(s3, l3, op)?;
+        if gb.len() != 2 * c || self.mean.len() != c || skip.len() != x.len() {
+            bail!(
+                "{op}: {} affine values and statistics for {} channels, input {:?}, residual {:?}",
+                gb.len(),
+                self.mean.len(),
+                l1.dims(),
+                l3.dims()
+            );
+        }
+        let coef: Vec<[f32; 2]> = (0..c)
+            .map(|ci| {
+                let scale = gb[ci] * self.inv_std[ci];
+                [scale, gb[c + ci] - self.mean[ci] * scale]
+            })
+            .collect();
+        let hw = h * w;
+        let mut y = vec![0f32; x.len()];
+        let per_task = MIN_TASK.div_ceil(hw).max(1);
+        y.par_chunks_mut(per_task * hw)
+            .enumerate()
+            .for_each(|(t, chunk)| {
+                for (j, o) in chunk.chunks_mut(hw).enumerate() {
+                    let p = t * per_task + j;
+                    let [a, k] = coef[p % c];
+                    let (xs, ss) = (&x[p * hw..(p + 1) * hw], &skip[p * hw..(p + 1) * hw]);
+                    for ((o, x), s) in o.iter_mut().zip(xs).zip(ss) {
+                        *o = ((a * *x + k) + *s).max(0.0);
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gb: &Tensor,
+        skip: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (need_dx, need_gb, need_skip) = (x.track_op(), gb.track_op(), skip.track_op());
+        if !(need_dx || need_gb || need_skip) {
+            return Ok((None, None, None));
+        }
+        // dy' = dy · [y > 0]: the residual's gradient, and the batch norm's upstream gradient.
+        let dyp = super::bn_eval::mask_by_sign(res, grad)?;
+        let c = self.mean.len();
+        let (dx, dgb) = if need_dx || need_gb {
+            let packed = x.apply_op3_no_bwd(
+                &dyp,
+                &dyp,
+                &BnTrainBwd {
+                    mean: self.mean.clone(),
+                    inv_std: self.inv_std.clone(),
+                    gamma: gb.narrow(0, 0, c)?.to_vec1::<f32>()?,
+                    dx: need_dx,
+                    relu: false,
+                },
+            )?;
+            let n = if need_dx { x.elem_count() } else { 0 };
+            let dx = if need_dx {
+                Some(packed.narrow(0, 0, n)?.reshape(x.shape())?)
+            } else {
+                None
+            };
+            (dx, need_gb.then(|| packed.narrow(0, n, 2 * c)).transpose()?)
+        } else {
+            (None, None)
+        };
+        Ok((dx, dgb, need_skip.then_some(dyp)))
+    }
+}
+
+/// The gradients `(x, dy, y) → [dx (B·C·H·W, when asked for), dγ (C), dβ (C)]`, flat, `y`
+/// the forward's output (read only after a ReLU, to mask `dy`). Not differentiable.
 #[derive(Debug, Clone)]
 struct BnTrainBwd {
     mean: Vec<f32>,
     inv_std: Vec<f32>,
+    /// γ per channel.
+    gamma: Vec<f32>,
     /// Whether `dx` is computed (and leads the output).
     dx: bool,
+    /// Whether the forward ended in a ReLU (`dy` counts only where `y > 0`).
+    relu: bool,
 }
 
 impl CustomOp3 for BnTrainBwd {
@@ -386,19 +611,35 @@ impl CustomOp3 for BnTrainBwd {
         }
         let x = f32_slice(s1, l1, op)?;
         let dy = f32_slice(s2, l2, op)?;
-        let g = f32_slice(s3, l3, op)?;
+        let g = &self.gamma;
         if g.len() != c {
             bail!("{op}: γ has {} values for {c} channels", g.len());
         }
+        let mask = if self.relu {
+            if l3.dims() != l1.dims() {
+                bail!("{op}: output {:?} for input {:?}", l3.dims(), l1.dims());
+            }
+            Some(f32_slice(s3, l3, op)?)
+        } else {
+            None
+        };
         let hw = h * w;
         // Per channel (Σ dy, Σ dy · x̂).
         let sums: Vec<(f64, f64)> = (0..c)
             .into_par_iter()
             .map(|ci| {
                 let m = self.mean[ci];
+                let masks = mask.map(|y| planes(y, c, hw, ci));
                 let (sa, sq) = planes(dy, c, hw, ci)
                     .zip(planes(x, c, hw, ci))
-                    .map(|(d, v)| sum_dy_dyx(d, v, m))
+                    .zip(
+                        masks
+                            .into_iter()
+                            .flatten()
+                            .map(Some)
+                            .chain(std::iter::repeat(None)),
+                    )
+                    .map(|((d, v), y)| sum_dy_dyx(d, v, y, m))
                     .fold((0.0, 0.0), |s, t| (s.0 + t.0, s.1 + t.1));
                 (sa, sq * self.inv_std[ci] as f64)
             })
@@ -418,7 +659,7 @@ impl CustomOp3 for BnTrainBwd {
                     [k as f32, bx as f32, k0 as f32]
                 })
                 .collect();
-            per_channel_affine(&mut out[..n], c, hw, dy, Some(x), &coef);
+            per_channel_affine(&mut out[..n], c, hw, dy, Some(x), mask, false, &coef);
         }
         for (ci, (sa, sq)) in sums.iter().enumerate() {
             out[n + ci] = *sq as f32;
@@ -473,8 +714,10 @@ mod tests {
 
     /// One train step of the fused and the primitive implementation from the same state: `y`,
     /// the running statistics afterwards and the gradients of `Σ y · r` in x, γ and β.
-    fn check(shape: &[usize], contiguous: bool) {
-        let tag = format!("x {shape:?} contiguous {contiguous}");
+    /// The fused op (with its ReLU when `relu`) against the primitive batch norm (followed by
+    /// `pool::relu`): values, running statistics, gradients, eval mode afterwards.
+    fn check(shape: &[usize], contiguous: bool, relu: bool) {
+        let tag = format!("x {shape:?} contiguous {contiguous} relu {relu}");
         let c = shape[1];
         let init = random_init(c);
         // Shift and scale the input so that the statistics are not ~(0, 1).
@@ -490,12 +733,28 @@ mod tests {
                 non_contiguous(xv.as_tensor())
             };
             assert_eq!(x.is_contiguous(), contiguous);
+            let act = |y: Tensor| {
+                if relu {
+                    crate::model::pool::relu(&y).unwrap()
+                } else {
+                    y
+                }
+            };
             let y = if fused {
                 assert!(is_supported(&x, vars[0].as_tensor(), vars[1].as_tensor()));
-                bn.forward_t(&x, true).unwrap()
+                if relu {
+                    bn.forward_relu_t(&x, true).unwrap()
+                } else {
+                    bn.forward_t(&x, true).unwrap()
+                }
             } else {
-                bn.forward_t_primitive(&x, true).unwrap()
+                act(bn.forward_t_primitive(&x, true).unwrap())
             };
+            if relu {
+                let neg = y.eq(0f32).unwrap().to_dtype(DType::F32).unwrap();
+                let share = neg.mean_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(share > 0.2, "{tag}: only {share} of the outputs clamped");
+            }
             let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
             assert!(g.get(vars[2].as_tensor()).is_none(), "{tag}: running mean");
             assert!(g.get(vars[3].as_tensor()).is_none(), "{tag}: running var");
@@ -508,7 +767,11 @@ mod tests {
                 grad(vars[0].as_tensor()),
                 grad(vars[1].as_tensor()),
                 // Eval mode after the step (running statistics in use).
-                bn.forward_t(&x, false).unwrap(),
+                if relu && fused {
+                    bn.forward_relu_t(&x, false).unwrap()
+                } else {
+                    act(bn.forward_t(&x, false).unwrap())
+                },
             ]);
         }
         let names = [
@@ -538,14 +801,78 @@ mod tests {
             [1, 11, 37, 29],
             [3, 64, 8, 8],
         ] {
-            check(&shape, true);
+            check(&shape, true, false);
+        }
+    }
+
+    #[test]
+    fn fused_relu_matches_primitive_batch_norm_then_relu() {
+        for shape in [
+            [1, 5, 5, 7],
+            [3, 13, 1, 1],
+            [2, 1, 3, 3],
+            [1, 11, 37, 29],
+            [3, 64, 8, 8],
+        ] {
+            check(&shape, true, true);
+        }
+        check(&[3, 5, 5, 7], false, true);
+    }
+
+    #[test]
+    fn fused_add_relu_matches_primitive_batch_norm_plus_residual_then_relu() {
+        for shape in [[1, 5, 5, 7], [3, 13, 1, 1], [2, 3, 9, 4], [3, 64, 8, 8]] {
+            let tag = format!("{shape:?}");
+            let init = random_init(shape[1]);
+            let x0 = ((randn(&shape) * 3.0).unwrap() + 2.0).unwrap();
+            // A residual of the output's scale, so that about half the sums are clamped.
+            let k0 = randn(&shape);
+            let r = randn(&shape);
+            let mut results = vec![];
+            for fused in [true, false] {
+                let (bn, vars) = batch_norm(&init);
+                let (xv, kv) = (
+                    Var::from_tensor(&x0).unwrap(),
+                    Var::from_tensor(&k0).unwrap(),
+                );
+                let (x, k) = (xv.as_tensor(), kv.as_tensor());
+                let y = if fused {
+                    bn.forward_add_relu_t(x, k, true).unwrap()
+                } else {
+                    let s = (bn.forward_t_primitive(x, true).unwrap() + k).unwrap();
+                    crate::model::pool::relu(&s).unwrap()
+                };
+                let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                let grad = |t: &Tensor| g.get(t).unwrap().clone();
+                results.push([
+                    y.clone(),
+                    vars[2].as_tensor().copy().unwrap(),
+                    vars[3].as_tensor().copy().unwrap(),
+                    grad(x),
+                    grad(vars[0].as_tensor()),
+                    grad(vars[1].as_tensor()),
+                    grad(k),
+                    bn.forward_add_relu_t(x, k, false).unwrap(),
+                ]);
+                let zero = y.eq(0f32).unwrap().to_dtype(DType::F32).unwrap();
+                let share = zero.mean_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(
+                    share > 0.2 && share < 0.8,
+                    "{tag}: {share} of the outputs clamped"
+                );
+            }
+            let names = ["y", "mean", "var", "dx", "dγ", "dβ", "dskip", "eval"];
+            for ((a, b), name) in results[0].iter().zip(&results[1]).zip(names) {
+                let e = rel_err(a, b);
+                assert!(e < 1e-4, "{tag}: {name} differs by {e}");
+            }
         }
     }
 
     #[test]
     fn non_contiguous_input() {
         for shape in [[3, 5, 5, 7], [1, 6, 4, 9], [3, 3, 2, 3]] {
-            check(&shape, false);
+            check(&shape, false, false);
         }
         // A narrowed view (offset and gaps) of a bigger tensor.
         let big = randn(&[4, 9, 8, 7]);

@@ -2,6 +2,7 @@
 //! trajectory-guided sampler, the flow-matching action expert, losses, ablations, parameter
 //! accounting and checkpoints.
 pub mod batchnorm;
+pub mod bn_eval;
 pub mod checkpoint;
 pub mod config;
 pub mod conv;

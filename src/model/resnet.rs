@@ -202,6 +202,11 @@ impl BatchNorm2d {
     /// Train mode on CPU f32 runs the fused op of [`super::batchnorm`]; everything else (eval
     /// mode, CUDA, f64, bf16/f16) the primitive implementation.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train {
+            if let Some(y) = self.eval_fused(x, None, false)? {
+                return Ok(y);
+            }
+        }
         if train && super::batchnorm::is_supported(x, &self.weight, &self.bias) {
             let (b, _, h, w) = self.check_input(x, train)?;
             let out = super::batchnorm::batch_norm_train(x, &self.weight, &self.bias, self.eps)?;
@@ -209,6 +214,72 @@ impl BatchNorm2d {
             return Ok(out.y);
         }
         self.forward_t_primitive(x, train)
+    }
+
+    /// `relu(self.forward_t(x, train))`; in train mode on CPU f32 one fused op
+    /// ([`super::batchnorm::batch_norm_train_relu`]: one graph node instead of two, so one
+    /// gradient accumulation and one pass each way fewer).
+    pub fn forward_relu_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train {
+            if let Some(y) = self.eval_fused(x, None, true)? {
+                return Ok(y);
+            }
+        }
+        if train && super::batchnorm::is_supported(x, &self.weight, &self.bias) {
+            let (b, _, h, w) = self.check_input(x, train)?;
+            let out =
+                super::batchnorm::batch_norm_train_relu(x, &self.weight, &self.bias, self.eps)?;
+            self.update_running_stats(&out.mean, &out.var, b * h * w)?;
+            return Ok(out.y);
+        }
+        relu(&self.forward_t(x, train)?)
+    }
+
+    /// `relu(self.forward_t(x, train) + skip)`, a residual block's end; on CPU f32 one fused op
+    /// ([`super::batchnorm::batch_norm_train_add_relu`] in train mode, [`super::bn_eval`] in
+    /// eval mode).
+    pub fn forward_add_relu_t(&self, x: &Tensor, skip: &Tensor, train: bool) -> Result<Tensor> {
+        if !train {
+            if let Some(y) = self.eval_fused(x, Some(skip), true)? {
+                return Ok(y);
+            }
+        } else if super::batchnorm::is_supported(x, &self.weight, &self.bias)
+            && skip.dims() == x.dims()
+            && skip.dtype() == DType::F32
+            && skip.device().is_cpu()
+        {
+            let (b, _, h, w) = self.check_input(x, train)?;
+            let out = super::batchnorm::batch_norm_train_add_relu(
+                x,
+                &self.weight,
+                &self.bias,
+                skip,
+                self.eps,
+            )?;
+            self.update_running_stats(&out.mean, &out.var, b * h * w)?;
+            return Ok(out.y);
+        }
+        relu(&(self.forward_t(x, train)? + skip)?)
+    }
+
+    /// Eval mode as one fused op (`None` where it does not apply: not CPU f32): the running
+    /// statistics folded into one per-channel scale and shift, then
+    /// [`super::bn_eval::scale_shift_act`].
+    fn eval_fused(&self, x: &Tensor, skip: Option<&Tensor>, relu: bool) -> Result<Option<Tensor>> {
+        let stats = [&self.weight, &self.bias];
+        if !super::bn_eval::is_supported(x, &self.weight, skip)
+            || stats.iter().any(|t| t.dtype() != DType::F32)
+            || self.running_var.dtype() != DType::F32
+            || self.running_mean.dtype() != DType::F32
+        {
+            return Ok(None);
+        }
+        self.check_input(x, false)?;
+        let var = self.running_var.as_detached_tensor();
+        let mean = self.running_mean.as_detached_tensor();
+        let scale = (&self.weight * (var + self.eps)?.sqrt()?.recip()?)?;
+        let shift = (&self.bias - (mean * &scale)?)?;
+        super::bn_eval::scale_shift_act(x, &scale, &shift, skip, relu).map(Some)
     }
 
     /// The dims of `x`, checked: `num_features` channels and, in train mode, more than one value
@@ -348,14 +419,13 @@ impl BasicBlock {
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.conv1.forward(x)?;
-        let y = relu(&self.bn1.forward_t(&y, train)?)?;
+        let y = self.bn1.forward_relu_t(&y, train)?;
         let y = self.conv2.forward(&y)?;
-        let y = self.bn2.forward_t(&y, train)?;
         let identity = match &self.downsample {
             Some((c, bn)) => bn.forward_t(&c.forward(x)?, train)?,
             None => x.clone(),
         };
-        relu(&(y + identity)?)
+        self.bn2.forward_add_relu_t(&y, &identity, train)
     }
 
     fn batch_norms<'a>(&'a self, prefix: &str, out: &mut Vec<(String, &'a BatchNorm2d)>) {
@@ -412,7 +482,7 @@ impl ResNet18Trunk {
             bail!("ResNet18Trunk: expected (B,3,H,W), got {:?}", x.shape());
         }
         let x = self.conv1.forward(x)?;
-        let x = relu(&self.bn1.forward_t(&x, train)?)?;
+        let x = self.bn1.forward_relu_t(&x, train)?;
         let mut x = max_pool2d(&x, 3, 2, 1)?;
         for blocks in &self.layers {
             for block in blocks {
