@@ -10,7 +10,7 @@
 //! Large buffers are split across the rayon threads in fixed chunks; every element's result
 //! depends on that element only, so the split does not change any value.
 
-use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Tensor};
+use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
 use crate::model::batchnorm::{f32_slice, f32_slice_mut};
@@ -69,6 +69,35 @@ impl<F: Fn(f32, f32, f32) -> f32 + Sync> InplaceOp3 for Elementwise<F> {
         }
         Ok(())
     }
+}
+
+/// `Σ t²` of a contiguous CPU f32 tensor in one read-only pass, without the full-size `t²`
+/// tensor of `sqr().sum_all()`: f32 partial sums in 8 lanes per run of `CHUNK` elements,
+/// totalled in f64 in a fixed order (the same value on any thread count). `None` for other
+/// tensors.
+pub fn sum_squares(t: &Tensor) -> Option<f64> {
+    if !applies(&[t]) {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(CpuStorage::F32(data)) = &*storage else {
+        return None;
+    };
+    let (a, b) = layout.contiguous_offsets()?;
+    let xs = data.get(a..b)?;
+    let run = |xs: &[f32]| -> f64 {
+        let mut acc = [0f32; 8];
+        let mut chunks = xs.chunks_exact(8);
+        for ch in &mut chunks {
+            for (a, v) in acc.iter_mut().zip(ch) {
+                *a += *v * *v;
+            }
+        }
+        let tail: f64 = chunks.remainder().iter().map(|v| f64::from(*v * *v)).sum();
+        acc.iter().map(|a| f64::from(*a)).sum::<f64>() + tail
+    };
+    let parts: Vec<f64> = xs.par_chunks(CHUNK).map(run).collect();
+    Some(parts.iter().sum())
 }
 
 fn apply(
@@ -131,4 +160,45 @@ pub fn ema_update(shadow: &Tensor, theta: &Tensor, decay: f64) -> Result<()> {
     apply(shadow, theta, theta, "fused-ema", |s, th, _| {
         (s * d + 0.0) + (th * omd + 0.0)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sum_squares_matches_candle_and_skips_what_it_cannot_read() {
+        // Below and above CHUNK, and a length that is not a multiple of the 8 lanes.
+        for n in [7usize, 40_000, 100_003] {
+            let v: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            let t = Tensor::new(v.as_slice(), &Device::Cpu).expect("tensor");
+            let want: f64 = v.iter().map(|x| f64::from(*x) * f64::from(*x)).sum();
+            let candle = f64::from(
+                t.sqr()
+                    .and_then(|s| s.sum_all())
+                    .and_then(|s| s.to_scalar::<f32>())
+                    .expect("sum"),
+            );
+            let got = sum_squares(&t).expect("a contiguous CPU f32 tensor");
+            assert!(
+                (got - want).abs() <= 1e-6 * want,
+                "{n}: {got} vs exact {want}"
+            );
+            assert!(
+                (got - candle).abs() <= 1e-5 * want,
+                "{n}: {got} vs candle {candle}"
+            );
+        }
+        let m = Tensor::arange(0f32, 12.0, &Device::Cpu)
+            .and_then(|t| t.reshape((3, 4)))
+            .expect("matrix");
+        assert!(sum_squares(&m.t().expect("transpose")).is_none());
+        assert!(sum_squares(&m.to_dtype(DType::F64).expect("f64")).is_none());
+        assert_eq!(
+            sum_squares(&m),
+            Some((0..12).map(|i| f64::from(i * i)).sum())
+        );
+    }
 }

@@ -269,8 +269,11 @@ impl Adam {
     /// Vars without a gradient in `grads` are skipped: their values, moments and
     /// per-var step count are untouched (as torch skips params whose `.grad` is None).
     pub fn step(&mut self, grads: &GradStore, clip: Option<f64>) -> Result<StepStats> {
-        // Collect (group, slot, grad) and the per-var sums of squares, in a fixed order.
+        // Collect (group, slot, grad) and the per-var sums of squares, in a fixed order: on the
+        // CPU in f32 by one read-only pass each (`fused::sum_squares`, on both paths, so that
+        // they clip alike), elsewhere as tensors reduced on their device.
         let mut present: Vec<(usize, usize, Tensor)> = Vec::new();
+        let mut host_sumsq: Vec<f64> = Vec::new();
         let mut sumsq: Vec<Tensor> = Vec::new();
         for (gi, g) in self.groups.iter().enumerate() {
             for (si, s) in g.slots.iter().enumerate() {
@@ -284,7 +287,10 @@ impl Adam {
                         );
                     }
                     let grad = grad.detach().to_dtype(DType::F32)?;
-                    sumsq.push(grad.sqr()?.sum_all()?);
+                    match fused::sum_squares(&grad) {
+                        Some(q) => host_sumsq.push(q),
+                        None => sumsq.push(grad.sqr()?.sum_all()?),
+                    }
                     present.push((gi, si, grad));
                 }
             }
@@ -301,7 +307,9 @@ impl Adam {
                 .map(|t| t.to_scalar::<f32>())
                 .collect::<Result<_>>()?,
         };
-        let grad_norm = per_var.iter().map(|&x| f64::from(x)).sum::<f64>().sqrt();
+        let grad_norm = (host_sumsq.iter().sum::<f64>()
+            + per_var.iter().map(|&x| f64::from(x)).sum::<f64>())
+        .sqrt();
         if !grad_norm.is_finite() {
             return Ok(StepStats {
                 grad_norm,
