@@ -199,8 +199,8 @@ impl BatchNorm2d {
     /// the running statistics (`r ← 0.9 r + 0.1 s`, unbiased variance), like torch. Eval mode:
     /// normalise with the running statistics.
     ///
-    /// Train mode on CPU f32 runs the fused op of [`super::batchnorm`]; everything else (eval
-    /// mode, CUDA, f64, bf16/f16) the primitive implementation.
+    /// On CPU f32 train mode runs the fused op of [`super::batchnorm`] and eval mode the one of
+    /// [`super::bn_eval`]; everything else (CUDA, f64, bf16/f16) the primitive implementation.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train {
             if let Some(y) = self.eval_fused(x, None, false)? {
@@ -266,9 +266,11 @@ impl BatchNorm2d {
     /// statistics folded into one per-channel scale and shift, then
     /// [`super::bn_eval::scale_shift_act`].
     fn eval_fused(&self, x: &Tensor, skip: Option<&Tensor>, relu: bool) -> Result<Option<Tensor>> {
-        let stats = [&self.weight, &self.bias];
+        let affine = [&self.weight, &self.bias];
         if !super::bn_eval::is_supported(x, &self.weight, skip)
-            || stats.iter().any(|t| t.dtype() != DType::F32)
+            || affine
+                .iter()
+                .any(|t| t.dtype() != DType::F32 || !t.device().is_cpu())
             || self.running_var.dtype() != DType::F32
             || self.running_mean.dtype() != DType::F32
         {
