@@ -11,9 +11,10 @@
 //! `cargo bench --bench model -- train` runs only the training steps; no argument runs all.
 //!
 //! The bench keeps freed memory in the heap as the binaries do ([`fram::model::heap`]); setting
-//! any glibc `MALLOC_*_` tunable turns that off. Environment effects are measured by launching
+//! any glibc `MALLOC_*_` tunable or `GLIBC_TUNABLES` turns that off. Environment effects are measured by launching
 //! the process twice (they must be set before the process starts), e.g.
-//! `MALLOC_MMAP_THRESHOLD_=131072 cargo bench --bench model -- train` (glibc's default heap) and
+//! `GLIBC_TUNABLES=glibc.malloc.check=0 cargo bench --bench model -- train` (glibc's own heap
+//! settings) and
 //! `RAYON_NUM_THREADS=1 cargo bench --bench model -- latency`.
 use std::fmt::Write as _;
 use std::time::Instant;

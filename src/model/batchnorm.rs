@@ -46,6 +46,12 @@ pub fn is_supported(x: &Tensor, weight: &Tensor, bias: &Tensor) -> bool {
             .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
 }
 
+/// Whether `skip` can be the residual of [`batch_norm_train_add_relu`] for `x`: CPU f32, of
+/// `x`'s shape.
+pub fn residual_is_supported(x: &Tensor, skip: &Tensor) -> bool {
+    skip.dims() == x.dims() && skip.dtype() == DType::F32 && skip.device().is_cpu()
+}
+
 /// Result of [`batch_norm_train`].
 #[derive(Debug, Clone)]
 pub struct BatchNormTrain {
@@ -66,7 +72,7 @@ pub fn batch_norm_train(
     bias: &Tensor,
     eps: f64,
 ) -> Result<BatchNormTrain> {
-    batch_norm_train_with(x, weight, bias, eps, false)
+    batch_norm_train_tail(x, weight, bias, eps, Tail::None)
 }
 
 /// [`batch_norm_train`] followed by a ReLU in the same op: `y = max(0, BN(x))`, with the
@@ -78,7 +84,7 @@ pub fn batch_norm_train_relu(
     bias: &Tensor,
     eps: f64,
 ) -> Result<BatchNormTrain> {
-    batch_norm_train_with(x, weight, bias, eps, true)
+    batch_norm_train_tail(x, weight, bias, eps, Tail::Relu)
 }
 
 /// `max(0, BN(x) + skip)`, the end of a ResNet basic block, as one op: [`batch_norm_train`]
@@ -91,7 +97,7 @@ pub fn batch_norm_train_add_relu(
     skip: &Tensor,
     eps: f64,
 ) -> Result<BatchNormTrain> {
-    if skip.dims() != x.dims() || skip.dtype() != DType::F32 || !skip.device().is_cpu() {
+    if !residual_is_supported(x, skip) {
         bail!(
             "fused batch-norm: residual {:?} {:?} on {:?} for input {:?}",
             skip.shape(),
@@ -101,17 +107,6 @@ pub fn batch_norm_train_add_relu(
         );
     }
     batch_norm_train_tail(x, weight, bias, eps, Tail::AddRelu(skip))
-}
-
-fn batch_norm_train_with(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    eps: f64,
-    relu: bool,
-) -> Result<BatchNormTrain> {
-    let tail = if relu { Tail::Relu } else { Tail::None };
-    batch_norm_train_tail(x, weight, bias, eps, tail)
 }
 
 /// What follows the normalisation inside the op.
@@ -221,8 +216,9 @@ fn planes(x: &[f32], c: usize, hw: usize, ci: usize) -> impl Iterator<Item = &[f
     x.chunks_exact(hw).skip(ci).step_by(c)
 }
 
-/// `Σ f(v)` over `xs`: f32 partial sums in 8 lanes, totalled in f64.
-fn sum_map(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+/// `Σ f(v)` over `xs`: f32 partial sums in 8 lanes, totalled in f64 (shared with
+/// `train::fused::sum_squares`).
+pub(crate) fn sum_map(xs: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     let mut acc = [0f32; 8];
     let mut chunks = xs.chunks_exact(8);
     for ch in &mut chunks {
@@ -265,18 +261,14 @@ fn sum_dy_dyx(dy: &[f32], x: &[f32], mask: Option<&[f32]>, m: f32) -> (f64, f64)
 }
 
 /// `out[i] = a[ci] · u[i] + b[ci] · v[i] + k[ci]` where `ci` is the channel of element `i`
-/// (`B·C` planes of `hw` values); `v` may be `None` (no `b` term). With `mask`, `u[i]` counts
-/// only where `mask[i] > 0` (the ReLU backward); with `relu`, `out[i]` is clamped at 0. Runs on
-/// the rayon threads in runs of whole planes.
-#[allow(clippy::too_many_arguments)]
+/// (`B·C` planes of `hw` values), the backward's `dx`; with `mask`, `u[i]` counts only where
+/// `mask[i] > 0` (after a ReLU). Runs on the rayon threads in runs of whole planes.
 fn per_channel_affine(
     out: &mut [f32],
-    c: usize,
-    hw: usize,
+    (c, hw): (usize, usize),
     u: &[f32],
-    v: Option<&[f32]>,
+    v: &[f32],
     mask: Option<&[f32]>,
-    relu: bool,
     coef: &[[f32; 3]],
 ) {
     let per_task = MIN_TASK.div_ceil(hw).max(1);
@@ -286,28 +278,17 @@ fn per_channel_affine(
             for (j, o) in chunk.chunks_mut(hw).enumerate() {
                 let p = t * per_task + j;
                 let [a, b, k] = coef[p % c];
-                let us = &u[p * hw..(p + 1) * hw];
-                match (v, mask) {
-                    (Some(v), Some(m)) => {
-                        let (vs, ms) = (&v[p * hw..(p + 1) * hw], &m[p * hw..(p + 1) * hw]);
+                let (us, vs) = (&u[p * hw..(p + 1) * hw], &v[p * hw..(p + 1) * hw]);
+                match mask {
+                    Some(m) => {
+                        let ms = &m[p * hw..(p + 1) * hw];
                         for (((o, u), v), m) in o.iter_mut().zip(us).zip(vs).zip(ms) {
                             *o = a * masked(*u, *m) + b * *v + k;
                         }
                     }
-                    (Some(v), None) => {
-                        let vs = &v[p * hw..(p + 1) * hw];
+                    None => {
                         for ((o, u), v) in o.iter_mut().zip(us).zip(vs) {
                             *o = a * *u + b * *v + k;
-                        }
-                    }
-                    (None, _) if relu => {
-                        for (o, u) in o.iter_mut().zip(us) {
-                            *o = (a * *u + k).max(0.0);
-                        }
-                    }
-                    (None, _) => {
-                        for (o, u) in o.iter_mut().zip(us) {
-                            *o = a * *u + k;
                         }
                     }
                 }
@@ -318,7 +299,7 @@ fn per_channel_affine(
 /// `d` where `y > 0`, else 0, without a branch (a bit mask: activations of random sign would
 /// make a branch mispredict half the time).
 #[inline(always)]
-fn masked(d: f32, y: f32) -> f32 {
+pub(crate) fn masked(d: f32, y: f32) -> f32 {
     f32::from_bits(d.to_bits() & u32::from(y > 0.0).wrapping_neg())
 }
 
@@ -361,6 +342,18 @@ impl CustomOp1 for BatchStats {
         out.extend(stats.iter().map(|s| s.1));
         Ok((CpuStorage::F32(out), Shape::from((2, c))))
     }
+}
+
+/// The per-channel `(γ/σ, β − μ·γ/σ)` of the train-mode forward, `1/σ` given.
+fn scale_shift(g: &[f32], b: &[f32], mean: &[f32], inv_std: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let scale: Vec<f32> = g.iter().zip(inv_std).map(|(g, is)| g * is).collect();
+    let shift = b
+        .iter()
+        .zip(mean)
+        .zip(&scale)
+        .map(|((b, m), a)| b - m * a)
+        .collect();
+    (scale, shift)
 }
 
 /// The forward `(x, γ, β) → y` with the batch statistics computed beforehand by [`BatchStats`].
@@ -412,14 +405,8 @@ impl CustomOp3 for BnTrainF32 {
                 be.len()
             );
         }
-        let coef: Vec<[f32; 3]> = (0..c)
-            .map(|ci| {
-                let scale = g[ci] * self.inv_std[ci];
-                [scale, 0.0, be[ci] - self.mean[ci] * scale]
-            })
-            .collect();
-        let mut y = vec![0f32; x.len()];
-        per_channel_affine(&mut y, c, h * w, x, None, None, self.relu, &coef);
+        let (scale, shift) = scale_shift(g, be, &self.mean, &self.inv_std);
+        let y = super::bn_eval::affine_act(x, h * w, &scale, &shift, None, self.relu);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -506,27 +493,8 @@ impl CustomOp3 for BnTrainAddRelu {
                 l3.dims()
             );
         }
-        let coef: Vec<[f32; 2]> = (0..c)
-            .map(|ci| {
-                let scale = gb[ci] * self.inv_std[ci];
-                [scale, gb[c + ci] - self.mean[ci] * scale]
-            })
-            .collect();
-        let hw = h * w;
-        let mut y = vec![0f32; x.len()];
-        let per_task = MIN_TASK.div_ceil(hw).max(1);
-        y.par_chunks_mut(per_task * hw)
-            .enumerate()
-            .for_each(|(t, chunk)| {
-                for (j, o) in chunk.chunks_mut(hw).enumerate() {
-                    let p = t * per_task + j;
-                    let [a, k] = coef[p % c];
-                    let (xs, ss) = (&x[p * hw..(p + 1) * hw], &skip[p * hw..(p + 1) * hw]);
-                    for ((o, x), s) in o.iter_mut().zip(xs).zip(ss) {
-                        *o = ((a * *x + k) + *s).max(0.0);
-                    }
-                }
-            });
+        let (scale, shift) = scale_shift(&gb[..c], &gb[c..], &self.mean, &self.inv_std);
+        let y = super::bn_eval::affine_act(x, h * w, &scale, &shift, Some(skip), true);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -543,7 +511,7 @@ impl CustomOp3 for BnTrainAddRelu {
             return Ok((None, None, None));
         }
         // dy' = dy · [y > 0]: the residual's gradient, and the batch norm's upstream gradient.
-        let dyp = super::bn_eval::mask_by_sign(res, grad)?;
+        let dyp = super::pool::relu_backward(res, grad)?;
         let c = self.mean.len();
         let (dx, dgb) = if need_dx || need_gb {
             let packed = x.apply_op3_no_bwd(
@@ -659,7 +627,7 @@ impl CustomOp3 for BnTrainBwd {
                     [k as f32, bx as f32, k0 as f32]
                 })
                 .collect();
-            per_channel_affine(&mut out[..n], c, hw, dy, Some(x), mask, false, &coef);
+            per_channel_affine(&mut out[..n], (c, hw), dy, x, mask, &coef);
         }
         for (ci, (sa, sq)) in sums.iter().enumerate() {
             out[n + ci] = *sq as f32;

@@ -82,6 +82,50 @@ pub fn scale_shift_act(
     )
 }
 
+/// `act(x · scale[c] + shift[c] (+ skip))` over the `B·C` planes of `hw` values of `x`, `c` the
+/// plane's channel, on the rayon threads in runs of whole planes: the forward of this op and of
+/// the train-mode ops of [`super::batchnorm`] (same operations in the same order as candle's
+/// `broadcast_mul`, `broadcast_add`, `+`, `relu`).
+pub(super) fn affine_act(
+    x: &[f32],
+    hw: usize,
+    scale: &[f32],
+    shift: &[f32],
+    skip: Option<&[f32]>,
+    relu: bool,
+) -> Vec<f32> {
+    let c = scale.len();
+    let mut y = vec![0f32; x.len()];
+    if hw == 0 || c == 0 {
+        return y;
+    }
+    let per_task = MIN_TASK.div_ceil(hw).max(1);
+    let act = |v: f32| if relu { v.max(0.0) } else { v };
+    y.par_chunks_mut(per_task * hw)
+        .enumerate()
+        .for_each(|(t, chunk)| {
+            for (j, o) in chunk.chunks_mut(hw).enumerate() {
+                let p = t * per_task + j;
+                let (a, k) = (scale[p % c], shift[p % c]);
+                let xs = &x[p * hw..(p + 1) * hw];
+                match skip {
+                    Some(s) => {
+                        let ss = &s[p * hw..(p + 1) * hw];
+                        for ((o, x), s) in o.iter_mut().zip(xs).zip(ss) {
+                            *o = act(a * *x + k + *s);
+                        }
+                    }
+                    None => {
+                        for (o, x) in o.iter_mut().zip(xs) {
+                            *o = act(a * *x + k);
+                        }
+                    }
+                }
+            }
+        });
+    y
+}
+
 /// The op over `(x, [scale; shift], skip)`.
 #[derive(Debug, Clone, Copy)]
 struct ScaleShiftAct {
@@ -118,37 +162,7 @@ impl CustomOp3 for ScaleShiftAct {
                 l1.dims()
             );
         }
-        let hw = h * w;
-        let mut y = vec![0f32; x.len()];
-        let per_task = MIN_TASK.div_ceil(hw.max(1)).max(1) * hw;
-        if per_task == 0 {
-            return Ok((CpuStorage::F32(y), l1.shape().clone()));
-        }
-        let relu = self.relu;
-        y.par_chunks_mut(per_task)
-            .enumerate()
-            .for_each(|(t, chunk)| {
-                for (j, o) in chunk.chunks_mut(hw).enumerate() {
-                    let p = t * (per_task / hw) + j;
-                    let (a, k) = (ss[p % c], ss[c + p % c]);
-                    let xs = &x[p * hw..(p + 1) * hw];
-                    match skip {
-                        Some(s) => {
-                            let ss = &s[p * hw..(p + 1) * hw];
-                            for ((o, x), s) in o.iter_mut().zip(xs).zip(ss) {
-                                let v = a * *x + k + *s;
-                                *o = if relu { v.max(0.0) } else { v };
-                            }
-                        }
-                        None => {
-                            for (o, x) in o.iter_mut().zip(xs) {
-                                let v = a * *x + k;
-                                *o = if relu { v.max(0.0) } else { v };
-                            }
-                        }
-                    }
-                }
-            });
+        let y = affine_act(x, h * w, &ss[..c], &ss[c..], skip, self.relu);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -168,7 +182,7 @@ impl CustomOp3 for ScaleShiftAct {
         let dy = grad.contiguous()?;
         // dy' (masked after a ReLU), the gradient of the residual and the base of the others.
         let dyp = if self.relu {
-            mask_by_sign(res, &dy)?
+            super::pool::relu_backward(res, &dy)?
         } else {
             dy
         };
@@ -186,45 +200,6 @@ impl CustomOp3 for ScaleShiftAct {
             None
         };
         Ok((dx, dss, need_skip.then_some(dyp)))
-    }
-}
-
-/// `dy · [y > 0]` for CPU f32 `y` and `dy` of one shape (the ReLU backward from its output),
-/// branch-free; detached.
-pub(crate) fn mask_by_sign(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
-    y.contiguous()?
-        .apply_op2_no_bwd(&dy.contiguous()?, &MaskBySign)
-}
-
-/// `(y, dy) → dy · [y > 0]`. Not differentiable.
-struct MaskBySign;
-
-impl candle_core::CustomOp2 for MaskBySign {
-    fn name(&self) -> &'static str {
-        "fram-mask-by-sign"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let (y, dy) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?);
-        if y.len() != dy.len() {
-            bail!("{op}: {} values, gradient {}", y.len(), dy.len());
-        }
-        let mut out = vec![0f32; y.len()];
-        out.par_chunks_mut(MIN_TASK)
-            .zip(y.par_chunks(MIN_TASK).zip(dy.par_chunks(MIN_TASK)))
-            .for_each(|(o, (y, d))| {
-                for ((o, y), d) in o.iter_mut().zip(y).zip(d) {
-                    *o = f32::from_bits(d.to_bits() & u32::from(*y > 0.0).wrapping_neg());
-                }
-            });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 

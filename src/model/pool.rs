@@ -21,7 +21,7 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use super::batchnorm::f32_slice as slice;
+use super::batchnorm::{f32_slice as slice, masked};
 use super::conv::dims4;
 
 /// Elements per rayon task of the element-wise ops.
@@ -60,8 +60,16 @@ impl CustomOp1 for Relu {
     }
 
     fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(res.apply_op2_no_bwd(&grad.contiguous()?, &ReluBwd)?))
+        relu_backward(res, grad).map(Some)
     }
+}
+
+/// The ReLU's backward from its output: `dy · [y > 0]` (detached), for CPU f32 `y` and `dy` of
+/// one shape; also the masked gradient of the fused ReLUs of [`super::batchnorm`] and
+/// [`super::bn_eval`].
+pub(crate) fn relu_backward(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    y.contiguous()?
+        .apply_op2_no_bwd(&dy.contiguous()?, &ReluBwd)
 }
 
 /// `(y, dy) → dy · [y > 0]`.
@@ -88,11 +96,10 @@ impl CustomOp2 for ReluBwd {
         dx.par_chunks_mut(CHUNK)
             .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
             .for_each(|(dx, (y, dy))| {
-                // Branch-free (a mask on the bits): with the signs of `y` at random, a branch here
+                // Branch-free (`masked`): with the signs of `y` at random, a branch here
                 // mispredicts half the time and ran 5× slower than the forward.
                 for ((dx, y), dy) in dx.iter_mut().zip(y).zip(dy) {
-                    let keep = u32::from(*y > 0.0).wrapping_neg();
-                    *dx = f32::from_bits(dy.to_bits() & keep);
+                    *dx = masked(*dy, *y);
                 }
             });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))

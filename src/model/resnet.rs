@@ -208,10 +208,7 @@ impl BatchNorm2d {
             }
         }
         if train && super::batchnorm::is_supported(x, &self.weight, &self.bias) {
-            let (b, _, h, w) = self.check_input(x, train)?;
-            let out = super::batchnorm::batch_norm_train(x, &self.weight, &self.bias, self.eps)?;
-            self.update_running_stats(&out.mean, &out.var, b * h * w)?;
-            return Ok(out.y);
+            return self.train_fused(x, super::batchnorm::batch_norm_train);
         }
         self.forward_t_primitive(x, train)
     }
@@ -226,11 +223,7 @@ impl BatchNorm2d {
             }
         }
         if train && super::batchnorm::is_supported(x, &self.weight, &self.bias) {
-            let (b, _, h, w) = self.check_input(x, train)?;
-            let out =
-                super::batchnorm::batch_norm_train_relu(x, &self.weight, &self.bias, self.eps)?;
-            self.update_running_stats(&out.mean, &out.var, b * h * w)?;
-            return Ok(out.y);
+            return self.train_fused(x, super::batchnorm::batch_norm_train_relu);
         }
         relu(&self.forward_t(x, train)?)
     }
@@ -244,22 +237,26 @@ impl BatchNorm2d {
                 return Ok(y);
             }
         } else if super::batchnorm::is_supported(x, &self.weight, &self.bias)
-            && skip.dims() == x.dims()
-            && skip.dtype() == DType::F32
-            && skip.device().is_cpu()
+            && super::batchnorm::residual_is_supported(x, skip)
         {
-            let (b, _, h, w) = self.check_input(x, train)?;
-            let out = super::batchnorm::batch_norm_train_add_relu(
-                x,
-                &self.weight,
-                &self.bias,
-                skip,
-                self.eps,
-            )?;
-            self.update_running_stats(&out.mean, &out.var, b * h * w)?;
-            return Ok(out.y);
+            return self.train_fused(x, |x, w, b, eps| {
+                super::batchnorm::batch_norm_train_add_relu(x, w, b, skip, eps)
+            });
         }
         relu(&(self.forward_t(x, train)? + skip)?)
+    }
+
+    /// Train mode through one of [`super::batchnorm`]'s fused ops `op(x, γ, β, ε)`: the input
+    /// checked, the running statistics updated from the batch statistics it returns.
+    fn train_fused(
+        &self,
+        x: &Tensor,
+        op: impl FnOnce(&Tensor, &Tensor, &Tensor, f64) -> Result<super::batchnorm::BatchNormTrain>,
+    ) -> Result<Tensor> {
+        let (b, _, h, w) = self.check_input(x, true)?;
+        let out = op(x, &self.weight, &self.bias, self.eps)?;
+        self.update_running_stats(&out.mean, &out.var, b * h * w)?;
+        Ok(out.y)
     }
 
     /// Eval mode as one fused op (`None` where it does not apply: not CPU f32): the running

@@ -13,7 +13,7 @@
 use candle_core::{bail, CpuStorage, DType, Device, InplaceOp3, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::model::batchnorm::{f32_slice, f32_slice_mut};
+use crate::model::batchnorm::{f32_slice, f32_slice_mut, sum_map};
 
 /// Elements per rayon task (below this, one thread).
 const CHUNK: usize = 1 << 15;
@@ -85,18 +85,10 @@ pub fn sum_squares(t: &Tensor) -> Option<f64> {
     };
     let (a, b) = layout.contiguous_offsets()?;
     let xs = data.get(a..b)?;
-    let run = |xs: &[f32]| -> f64 {
-        let mut acc = [0f32; 8];
-        let mut chunks = xs.chunks_exact(8);
-        for ch in &mut chunks {
-            for (a, v) in acc.iter_mut().zip(ch) {
-                *a += *v * *v;
-            }
-        }
-        let tail: f64 = chunks.remainder().iter().map(|v| f64::from(*v * *v)).sum();
-        acc.iter().map(|a| f64::from(*a)).sum::<f64>() + tail
-    };
-    let parts: Vec<f64> = xs.par_chunks(CHUNK).map(run).collect();
+    let parts: Vec<f64> = xs
+        .par_chunks(CHUNK)
+        .map(|p| sum_map(p, |v| v * v))
+        .collect();
     Some(parts.iter().sum())
 }
 
