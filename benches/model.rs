@@ -495,6 +495,9 @@ fn gflops(flops: f64, ms: f64) -> f64 {
 }
 
 fn main() {
+    // As the binaries do (see fram::model::threads): set before `RAYON_NUM_THREADS` is read.
+    let rayon_env = std::env::var("RAYON_NUM_THREADS").ok();
+    fram::model::threads::fix_thread_count();
     let heap_kept = fram::model::heap::keep_freed_memory();
     let filters: Vec<String> = std::env::args()
         .skip(1)
@@ -504,9 +507,7 @@ fn main() {
     let paper = FramConfig::paper(Variant::Fram);
     let tiny = FramConfig::tiny(Variant::Fram);
 
-    let env_of = |k: &str| std::env::var(k).ok();
     let malloc = !heap_kept;
-    let rayon_env = env_of("RAYON_NUM_THREADS");
     let load_start = loadavg();
     let sgemm_start = calib_sgemm();
     let wall = Instant::now();
@@ -545,7 +546,9 @@ fn main() {
         cpu_model(),
         threads,
         rayon::current_num_threads(),
-        rayon_env.as_deref().unwrap_or("unset"),
+        rayon_env
+            .as_deref()
+            .unwrap_or("unset (set to candle's count by fram::model::threads)"),
         if heap_kept {
             "freed memory kept for reuse (fram::model::heap)"
         } else {

@@ -201,6 +201,9 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
+    // Before any thread starts: candle's thread count from the environment, not from
+    // /proc/cpuinfo on every matmul (see model::threads).
+    fram::model::threads::fix_thread_count();
     // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
     fram::model::heap::keep_freed_memory();
     fram::data::disable_hdf5_file_locking();

@@ -18,6 +18,7 @@ pub mod sampler;
 pub mod siglip_text;
 #[cfg(test)]
 mod test_util;
+pub mod threads;
 pub mod toy_text;
 
 pub use config::{FramConfig, Variant};
