@@ -81,6 +81,7 @@ fn run(label: &str, model_config: &Path, replay: &Path, out: &mut String) {
                 rtde_port: 0,
                 script_port: 0,
                 gripper_port: 0,
+                dashboard_port: 0,
                 ..SimControllerConfig::default()
             })
             .expect("simulator")

@@ -6,6 +6,8 @@ bash scripts/install-deps.sh
 # The simulator venvs the fram-eval tests drive: LIBERO (.venv) and LIBERO-Plus (.venv-plus).
 bash scripts/setup-sim.sh
 bash scripts/setup-sim.sh --plus
+# ur_rtde from PyPI (.venv-ur), the independent client of the robot tests (tests/ur_rtde.rs).
+bash scripts/setup-ur-rtde.sh
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

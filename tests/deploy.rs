@@ -132,6 +132,7 @@ fn sim() -> SimController {
         rtde_port: 0,
         script_port: 0,
         gripper_port: 0,
+        dashboard_port: 0,
         ..SimControllerConfig::default()
     })
     .expect("simulator")
@@ -455,6 +456,8 @@ fn sim_controller_serves_rtde_until_ctrl_c() {
             "--script-port",
             "0",
             "--gripper-port",
+            "0",
+            "--dashboard-port",
             "0",
         ])
         .stdout(Stdio::piped())

@@ -86,6 +86,9 @@ struct SimArgs {
     /// Robotiq URCap socket port.
     #[arg(long, default_value_t = 63352)]
     gripper_port: u16,
+    /// Dashboard Server port.
+    #[arg(long, default_value_t = 29999)]
+    dashboard_port: u16,
     /// Initial joint angles (rad), comma-separated.
     #[arg(long, value_delimiter = ',', num_args = 6, default_values_t = SimControllerConfig::default().initial_q)]
     q: Vec<f64>,
@@ -119,14 +122,18 @@ fn run_sim(a: SimArgs) -> Result<ExitCode> {
         rtde_port: a.port,
         script_port: a.script_port,
         gripper_port: a.gripper_port,
+        dashboard_port: a.dashboard_port,
         initial_q: q,
         ..SimControllerConfig::default()
     };
     let sim = SimController::spawn(&cfg).context("starting the controller simulator")?;
     let e = sim.endpoints();
     println!(
-        "simulated UR e-Series controller: RTDE {}, secondary interface {}, Robotiq {} (Ctrl-C stops)",
-        e.rtde, e.script, e.gripper
+        "simulated UR e-Series controller: RTDE {}, secondary interface {}, dashboard {}, Robotiq {} (Ctrl-C stops)",
+        e.rtde,
+        e.script,
+        sim.dashboard_addr(),
+        e.gripper
     );
     let stop = fram::train::run::install_signal_flag()?;
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
@@ -210,6 +217,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
                     rtde_port: 0,
                     script_port: 0,
                     gripper_port: 0,
+                    dashboard_port: 0,
                     ..SimControllerConfig::default()
                 };
                 sims.push(SimController::spawn(&sc).context("starting a controller simulator")?);

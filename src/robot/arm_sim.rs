@@ -139,6 +139,8 @@ pub struct ArmSim {
     arm: Ur5e,
     q: [f64; 6],
     qd: [f64; 6],
+    /// `qd` before the last [`ArmSim::step`] (for `target_qdd`).
+    previous_qd: [f64; 6],
     time: f64,
     robot_mode: i32,
     safety_status: i32,
@@ -172,6 +174,7 @@ impl ArmSim {
             arm: Ur5e::default(),
             q: initial_q,
             qd: [0.0; 6],
+            previous_qd: [0.0; 6],
             time: 0.0,
             robot_mode: ROBOT_MODE_RUNNING,
             safety_status: SAFETY_STATUS_NORMAL,
@@ -231,6 +234,7 @@ impl ArmSim {
     /// Advance one control period.
     pub fn step(&mut self) {
         let dt = self.cfg.period;
+        self.previous_qd = self.qd;
         self.time += dt;
         let Some(mut prog) = self.program.take() else {
             self.qd = [0.0; 6];
@@ -416,6 +420,21 @@ impl ArmSim {
         self.abort_program();
     }
 
+    /// Set robot_mode (the dashboard's `power on`: IDLE, `brake release`: RUNNING). Any mode but
+    /// RUNNING stops motion and aborts the program.
+    pub fn set_robot_mode(&mut self, mode: i32) {
+        self.robot_mode = mode;
+        if mode != ROBOT_MODE_RUNNING {
+            self.abort_program();
+        }
+    }
+
+    /// Abort the running program, as the dashboard's `stop` (status register NotRunning,
+    /// runtime_state STOPPED, motion stops at once).
+    pub fn abort(&mut self) {
+        self.abort_program();
+    }
+
     /// Power on and release the brakes (robot_mode RUNNING).
     pub fn power_on(&mut self) {
         self.robot_mode = ROBOT_MODE_RUNNING;
@@ -450,6 +469,11 @@ impl ArmSim {
 
     pub fn qd(&self) -> [f64; 6] {
         self.qd
+    }
+
+    /// `qd` before the last [`Self::step`].
+    pub fn previous_qd(&self) -> [f64; 6] {
+        self.previous_qd
     }
 
     pub fn robot_mode(&self) -> i32 {

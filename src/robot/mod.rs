@@ -14,7 +14,9 @@
 //! | [`priority`] | real-time servo threads, background inference threads |
 //! | [`record`] | the session recording (MCAP, ROS 2 message types) |
 //! | [`session`] | one deploy session: cameras, states, policy, command stream, supervisor |
-//! | [`sim_controller`] | the UR controller simulator (RTDE + secondary interface + Robotiq) |
+//! | [`sim_controller`] | the UR controller simulator (RTDE + secondary interface + dashboard + Robotiq) |
+//! | [`sim_io`] | the simulator's RTDE variable table values and the IO clients write |
+//! | [`dashboard`] | the simulator's Dashboard Server (port 29999) |
 //! | [`deploy_config`] | `configs/deploy_ur5e_dual.toml` |
 //!
 //! ## The register contract between fram-deploy and the servo program
@@ -27,6 +29,7 @@
 pub mod arm_sim;
 pub mod camera;
 pub mod control;
+pub mod dashboard;
 pub mod deploy_config;
 pub mod priority;
 pub mod record;
@@ -36,6 +39,7 @@ pub mod rtde_client;
 pub mod rtde_server;
 pub mod session;
 pub mod sim_controller;
+pub mod sim_io;
 pub mod urscript;
 
 /// First input double register of the target pose (six consecutive registers).

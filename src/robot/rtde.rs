@@ -507,6 +507,7 @@ const NAMED: &[(&str, VarType, bool)] = {
         ("output_bit_registers32_to_63", Uint32, false),
         ("payload", Double, false),
         ("payload_cog", Vector3d, false),
+        ("payload_inertia", Vector6d, false),
         ("script_control_line", Uint32, false),
         ("ft_raw_wrench", Vector6d, false),
         // inputs
@@ -536,6 +537,28 @@ fn lookup(name: &str) -> Option<(VarType, bool)> {
         .iter()
         .find(|(prefix, lo, hi, _, _)| register_index(name, prefix, *lo..=*hi))
         .map(|&(_, _, _, t, input)| (t, input))
+}
+
+/// Every variable name of the table that is not an input (named variables, then each register).
+pub fn output_names() -> Vec<String> {
+    table_names(false)
+}
+
+/// Every variable name a client may write in an input recipe.
+pub fn input_names() -> Vec<String> {
+    table_names(true)
+}
+
+fn table_names(inputs: bool) -> Vec<String> {
+    let named = NAMED
+        .iter()
+        .filter(|(_, _, i)| *i == inputs)
+        .map(|(n, _, _)| (*n).to_owned());
+    let registers = REGISTERS
+        .iter()
+        .filter(|r| r.4 == inputs)
+        .flat_map(|&(prefix, lo, hi, _, _)| (lo..=hi).map(move |i| format!("{prefix}{i}")));
+    named.chain(registers).collect()
 }
 
 /// The controller's type of a variable (output or input), `None` if the controller does not
@@ -955,27 +978,26 @@ fn utf8<'a>(bytes: &'a [u8], field: &'static str) -> Result<&'a str, RtdeError> 
     std::str::from_utf8(bytes).map_err(|_| RtdeError::InvalidUtf8 { field })
 }
 
+/// A recipe's comma-separated names, as a controller reads them: one trailing comma is
+/// ignored (`ur_rtde` ends every recipe with one, and PolyScope accepts it); an empty name
+/// between two commas is kept as `""`, which no variable has, so the server answers
+/// `NOT_FOUND` for it instead of dropping the connection.
 fn split_names(bytes: &[u8]) -> Result<Vec<String>, RtdeError> {
     if bytes.len() > MAX_NAMES_LEN {
         return Err(RtdeError::NamesTooLong(bytes.len()));
     }
     let s = utf8(bytes, "variable names")?;
+    let s = s.strip_suffix(',').unwrap_or(s);
     if s.is_empty() {
         return Ok(Vec::new());
     }
-    s.split(',')
-        .map(|n| {
-            if n.is_empty() {
-                Err(RtdeError::InvalidName(n.to_owned()))
-            } else {
-                Ok(n.to_owned())
-            }
-        })
-        .collect()
+    Ok(s.split(',').map(str::to_owned).collect())
 }
 
+/// A reply's comma-separated types (one trailing comma tolerated, as in [`split_names`]).
 fn split_types(bytes: &[u8]) -> Result<Vec<VarType>, RtdeError> {
     let s = utf8(bytes, "variable types")?;
+    let s = s.strip_suffix(',').unwrap_or(s);
     if s.is_empty() {
         return Ok(Vec::new());
     }
@@ -1312,13 +1334,50 @@ mod tests {
             decode(&hex("00 07 4f 40 7f 40 00"), Direction::ToController, &b),
             Err(RtdeError::Truncated { .. })
         ));
-        // empty name in the list
-        let mut empty = hex("00 0f 4f 40 7f 40 00 00 00 00 00");
-        empty.extend_from_slice(b"a,b,");
-        assert!(matches!(
-            decode(&empty, Direction::ToController, &b),
-            Err(RtdeError::InvalidName(_))
-        ));
+        // A trailing comma (ur_rtde's recipes) is ignored; an inner empty name is kept, for
+        // the server to answer NOT_FOUND.
+        let mut trailing = hex("00 0f 4f 40 7f 40 00 00 00 00 00");
+        trailing.extend_from_slice(b"a,b,");
+        assert_eq!(
+            decode(&trailing, Direction::ToController, &b)
+                .unwrap()
+                .map(|(p, _)| p),
+            Some(Packet::SetupOutputs {
+                frequency: 500.0,
+                names: vec!["a".into(), "b".into()]
+            })
+        );
+        let mut inner = hex("00 0f 4f 40 7f 40 00 00 00 00 00");
+        inner.extend_from_slice(b"a,,b");
+        assert_eq!(
+            decode(&inner, Direction::ToController, &b)
+                .unwrap()
+                .map(|(p, _)| p),
+            Some(Packet::SetupOutputs {
+                frequency: 500.0,
+                names: vec!["a".into(), "".into(), "b".into()]
+            })
+        );
+        let mut comma = hex("00 04 49");
+        comma.extend_from_slice(b",");
+        assert_eq!(
+            decode(&comma, Direction::ToController, &b)
+                .unwrap()
+                .map(|(p, _)| p),
+            Some(Packet::SetupInputs { names: vec![] })
+        );
+        // A reply's types with a trailing comma.
+        let mut types = hex("00 0b 4f 01");
+        types.extend_from_slice(b"DOUBLE,");
+        assert_eq!(
+            decode(&types, Direction::FromController, &b)
+                .unwrap()
+                .map(|(p, _)| p),
+            Some(Packet::SetupOutputsReply {
+                recipe_id: 1,
+                types: vec![VarType::Double]
+            })
+        );
         // unknown type name in a reply
         let mut unk = hex("00 08 4f 01");
         unk.extend_from_slice(b"REAL");
@@ -1739,11 +1798,23 @@ mod tests {
                 let (size, _) = header.unwrap();
                 assert_eq!(n, size);
                 assert!(n >= HEADER_LEN && n <= buf.len());
-                // Canonical: the packet re-encodes to exactly the bytes it came from.
-                assert_eq!(encode(&p).unwrap(), &buf[..n]);
+                // Canonical: the packet re-encodes to exactly the bytes it came from, except for
+                // what decoding tolerates in a name or type list (a trailing comma; an empty
+                // name, which cannot be encoded): then the re-encoding decodes to the packet.
+                match encode(&p) {
+                    Ok(bytes) if bytes == buf[..n] => {}
+                    Ok(bytes) => {
+                        assert!(buf[..n].ends_with(b","), "{p:?}");
+                        let again = decode(&bytes, dir, b).unwrap().unwrap().0;
+                        assert_eq!(format!("{again:?}"), format!("{p:?}"));
+                    }
+                    Err(RtdeError::InvalidName(name)) => assert!(name.is_empty(), "{p:?}"),
+                    Err(e) => panic!("{p:?} does not re-encode: {e}"),
+                }
                 // Alone, and followed by anything, it decodes the same.
                 let alone = decode(&buf[..n], dir, b).unwrap().unwrap();
-                assert_eq!(encode(&alone.0).unwrap(), &buf[..n]);
+                // (Debug, not ==: a data package may hold NaN.)
+                assert_eq!(format!("{:?}", alone.0), format!("{p:?}"));
                 let k = rng.below(n);
                 assert!(matches!(decode(&buf[..k], dir, b), Ok(None)));
             }

@@ -13,8 +13,9 @@
 //! - setup inputs: `NOT_FOUND` for names that are not inputs, `IN_USE` for names another
 //!   connected client set up; a recipe with either is refused (recipe id 0), otherwise its names
 //!   are this client's until it disconnects;
-//! - start / pause (start needs a recipe); input data packages are applied to the backend
-//!   while started;
+//! - start / pause (start needs a recipe; it starts the output streams); input data packages
+//!   are applied to the backend whether started or not, as a controller does (`ur_rtde`'s
+//!   `RTDEIOInterface` never sends start);
 //! - text messages from the client are kept ([`ServerHandle::texts`]).
 //!
 //! Nothing a client sends makes it panic: a malformed packet closes that client, after a
@@ -450,7 +451,6 @@ struct Conn {
     input_names: HashMap<u8, Vec<String>>,
     next_input_id: u16,
     next_output_id: u16,
-    ignored_inputs_logged: bool,
 }
 
 /// Reads and handles the client's packets until the connection ends; returns why it ended.
@@ -461,7 +461,6 @@ fn read_loop(shared: &Shared, session: &Session, mut stream: TcpStream) -> Strin
         input_names: HashMap::new(),
         next_input_id: 1,
         next_output_id: 1,
-        ignored_inputs_logged: false,
     };
     let mut buf: Vec<u8> = Vec::new();
     let mut chunk = [0u8; 16 * 1024];
@@ -596,7 +595,7 @@ fn handle(shared: &Shared, session: &Session, conn: &mut Conn, p: Packet) -> Res
             Packet::PauseReply(true)
         }
         Packet::Data { recipe_id, values } => {
-            apply_inputs(shared, session, conn, recipe_id, values);
+            apply_inputs(shared, conn, recipe_id, values);
             return Ok(());
         }
         // Decoding towards the controller gives requests only; anything else is a bug there.
@@ -740,23 +739,9 @@ fn setup_inputs(shared: &Shared, session: &Session, conn: &mut Conn, names: Vec<
     }
 }
 
-fn apply_inputs(
-    shared: &Shared,
-    session: &Session,
-    conn: &mut Conn,
-    recipe_id: u8,
-    values: Vec<Value>,
-) {
-    if !session.started.load(Ordering::SeqCst) {
-        if !conn.ignored_inputs_logged {
-            conn.ignored_inputs_logged = true;
-            shared.event(format!(
-                "client {}: input data while not started ignored",
-                session.peer
-            ));
-        }
-        return;
-    }
+fn apply_inputs(shared: &Shared, conn: &mut Conn, recipe_id: u8, values: Vec<Value>) {
+    // Applied whether or not the client sent start: a controller does (ur_rtde's
+    // RTDEIOInterface sets up its input recipes and writes without ever starting).
     // decode() found the recipe in `conn.inputs`, so its names are there too.
     if let Some(names) = conn.input_names.get(&recipe_id) {
         for (n, v) in names.iter().zip(values) {

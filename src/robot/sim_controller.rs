@@ -1,8 +1,9 @@
 //! The UR controller simulator: one simulated UR e-Series controller per arm, on loopback —
 //! the RTDE server ([`rtde_server`](super::rtde_server)) over the kinematic arm
-//! ([`arm_sim`](super::arm_sim)) stepped at the control period in real time, a secondary-interface
-//! receiver that loads the servo program it is sent, and the Robotiq socket
-//! ([`robotiq`](super::robotiq)). Faults for tests: dropped connection, stalled stream, malformed
+//! ([`arm_sim`](super::arm_sim)) stepped at the control period in real time, with the full RTDE
+//! variable table and the clients' IO ([`sim_io`](super::sim_io)), a secondary-interface
+//! receiver that loads the servo program it is sent, the Dashboard Server
+//! ([`dashboard`](super::dashboard)) and the Robotiq socket ([`robotiq`](super::robotiq)). Faults for tests: dropped connection, stalled stream, malformed
 //! packets (RTDE), protective stop (arm).
 use std::io::Read;
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpListener};
@@ -12,10 +13,12 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::robot::arm_sim::{ArmSim, ArmSimConfig};
+use crate::robot::dashboard::{self, DashboardServer};
 use crate::robot::robotiq::{RobotiqSim, RobotiqSimHandle};
-use crate::robot::rtde::{variable_type, Value};
+use crate::robot::rtde::Value;
 use crate::robot::rtde_server::{Faults, RtdeBackend, RtdeServer, ServerHandle};
 use crate::robot::session::Endpoints;
+use crate::robot::sim_io::{output_value, register, IoState};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -37,6 +40,8 @@ pub struct SimControllerConfig {
     pub rtde_port: u16,
     pub script_port: u16,
     pub gripper_port: u16,
+    /// Dashboard Server port (29999 on a controller).
+    pub dashboard_port: u16,
     pub initial_q: [f64; 6],
     pub arm: ArmSimConfig,
     /// Largest RTDE output frequency (Hz): 500 on e-Series, 125 on CB3.
@@ -50,6 +55,7 @@ impl Default for SimControllerConfig {
             rtde_port: 30004,
             script_port: 30002,
             gripper_port: 63352,
+            dashboard_port: 29999,
             // Tool pointing down in front of the base, elbow up.
             initial_q: [0.0, -1.6, 1.7, -1.7, -std::f64::consts::FRAC_PI_2, 0.0],
             arm: ArmSimConfig::default(),
@@ -60,45 +66,23 @@ impl Default for SimControllerConfig {
 
 struct Backend {
     arm: Arc<Mutex<ArmSim>>,
+    io: Arc<Mutex<IoState>>,
 }
 
-fn lock(m: &Mutex<ArmSim>) -> std::sync::MutexGuard<'_, ArmSim> {
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn register(name: &str, prefix: &str) -> Option<usize> {
-    name.strip_prefix(prefix)?.parse().ok()
 }
 
 impl RtdeBackend for Backend {
     fn output(&self, name: &str) -> Option<Value> {
-        let a = lock(&self.arm);
-        let v = match name {
-            "timestamp" => Value::F64(a.time()),
-            "actual_TCP_pose" | "target_TCP_pose" => Value::V6(a.tcp_pose()),
-            "actual_q" | "target_q" => Value::V6(a.q()),
-            "actual_qd" => Value::V6(a.qd()),
-            "robot_mode" => Value::I32(a.robot_mode()),
-            "safety_mode" | "safety_status" => Value::I32(a.safety_status()),
-            "runtime_state" => Value::U32(a.runtime_state().max(0) as u32),
-            "speed_scaling" | "target_speed_fraction" => Value::F64(1.0),
-            _ => {
-                if let Some(n) = register(name, "output_int_register_") {
-                    Value::I32(a.output_int(n)?)
-                } else if let Some(n) = register(name, "input_int_register_") {
-                    Value::I32(a.input_int(n)?)
-                } else if let Some(n) = register(name, "input_double_register_") {
-                    Value::F64(a.input_double(n)?)
-                } else {
-                    return None;
-                }
-            }
-        };
-        // Only answer with the type the controller's table has.
-        (variable_type(name) == Some(v.var_type())).then_some(v)
+        let io = lock(&self.io).clone();
+        output_value(name, &lock(&self.arm), &io)
     }
 
     fn input(&self, name: &str, value: Value) {
+        if lock(&self.io).write(name, &value) {
+            return;
+        }
         let mut a = lock(&self.arm);
         match value {
             Value::F64(x) => {
@@ -116,14 +100,16 @@ impl RtdeBackend for Backend {
     }
 
     fn controller_version(&self) -> (u32, u32, u32, u32) {
-        (5, 11, 1, 108)
+        dashboard::VERSION
     }
 }
 
 /// A running simulated controller.
 pub struct SimController {
     arm: Arc<Mutex<ArmSim>>,
+    io: Arc<Mutex<IoState>>,
     rtde: ServerHandle,
+    dashboard: DashboardServer,
     gripper: RobotiqSimHandle,
     script_addr: SocketAddr,
     stop: Arc<AtomicBool>,
@@ -137,12 +123,25 @@ impl SimController {
             ArmSim::new(cfg.initial_q, cfg.arm).map_err(|e| SimError::Start(e.to_string()))?;
         let arm = Arc::new(Mutex::new(arm));
         let stop = Arc::new(AtomicBool::new(false));
+        let io = Arc::new(Mutex::new(IoState::default()));
         let rtde = RtdeServer::spawn(
             SocketAddr::new(cfg.bind, cfg.rtde_port),
-            Arc::new(Backend { arm: arm.clone() }),
+            Arc::new(Backend {
+                arm: arm.clone(),
+                io: io.clone(),
+            }),
             cfg.max_frequency,
         )
         .map_err(|e| SimError::Start(format!("RTDE server: {e}")))?;
+        let dashboard =
+            DashboardServer::spawn(SocketAddr::new(cfg.bind, cfg.dashboard_port), arm.clone())
+                .map_err(|source| SimError::Io {
+                    what: format!(
+                        "binding the Dashboard Server on {}:{}",
+                        cfg.bind, cfg.dashboard_port
+                    ),
+                    source,
+                })?;
         let gripper = RobotiqSim::spawn(SocketAddr::new(cfg.bind, cfg.gripper_port))
             .map_err(|e| SimError::Start(format!("Robotiq socket: {e}")))?;
         let script =
@@ -221,7 +220,9 @@ impl SimController {
         }
         Ok(Self {
             arm,
+            io,
             rtde,
+            dashboard,
             gripper,
             script_addr,
             stop,
@@ -236,6 +237,16 @@ impl SimController {
             script: self.script_addr,
             gripper: self.gripper.local_addr(),
         }
+    }
+
+    /// The Dashboard Server's address.
+    pub fn dashboard_addr(&self) -> SocketAddr {
+        self.dashboard.local_addr()
+    }
+
+    /// The IO clients have written (digital/analog outputs, speed slider, bit registers).
+    pub fn io(&self) -> IoState {
+        lock(&self.io).clone()
     }
 
     /// RTDE faults: dropped connections, stalled stream, malformed packets.
@@ -269,6 +280,7 @@ impl SimController {
             let _ = t.join();
         }
         self.rtde.shutdown();
+        self.dashboard.shutdown();
         self.gripper.shutdown();
     }
 }
