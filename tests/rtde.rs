@@ -701,3 +701,86 @@ fn shutdown_closes_clients() {
     };
     assert!(matches!(e, RtdeError::Closed { .. }), "{e}");
 }
+
+/// A scripted controller that sends what a real one may send around its replies: text messages
+/// before and between them, a repeated reply nobody asked for, types with a trailing comma, and
+/// recipe ids that do not start at 1.
+#[test]
+fn client_tolerates_what_a_controller_sends() {
+    fn packet(ty: u8, body: &[u8]) -> Vec<u8> {
+        let mut p = ((body.len() + 3) as u16).to_be_bytes().to_vec();
+        p.push(ty);
+        p.extend_from_slice(body);
+        p
+    }
+    fn text(msg: &str) -> Vec<u8> {
+        let mut b = vec![msg.len() as u8];
+        b.extend_from_slice(msg.as_bytes());
+        b.push(4);
+        b.extend_from_slice(b"PLC ");
+        b.push(3); // INFO
+        packet(b'M', &b)
+    }
+    fn read_request(t: &mut TcpStream) -> u8 {
+        let mut h = [0u8; 3];
+        t.read_exact(&mut h).unwrap();
+        let n = u16::from_be_bytes([h[0], h[1]]) as usize;
+        let mut rest = vec![0u8; n - 3];
+        t.read_exact(&mut rest).unwrap();
+        h[2]
+    }
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    let h = thread::spawn(move || {
+        let (mut t, _) = l.accept().unwrap();
+        t.set_read_timeout(Some(T)).unwrap();
+        assert_eq!(read_request(&mut t), b'V');
+        t.write_all(&text("booting")).unwrap();
+        t.write_all(&packet(b'P', &[1])).unwrap(); // a pause reply nobody asked for
+        t.write_all(&packet(b'V', &[1])).unwrap();
+        assert_eq!(read_request(&mut t), b'v');
+        let mut v = Vec::new();
+        for x in [5u32, 12, 0, 1234] {
+            v.extend_from_slice(&x.to_be_bytes());
+        }
+        t.write_all(&text("hello")).unwrap();
+        t.write_all(&packet(b'v', &v)).unwrap();
+        assert_eq!(read_request(&mut t), b'O');
+        let mut o = vec![7u8];
+        o.extend_from_slice(b"DOUBLE,INT32,");
+        t.write_all(&packet(b'O', &o)).unwrap();
+        assert_eq!(read_request(&mut t), b'S');
+        t.write_all(&packet(b'S', &[1])).unwrap();
+        t.write_all(&packet(b'S', &[1])).unwrap(); // repeated
+        for i in 0..3u8 {
+            let mut d = vec![7u8];
+            d.extend_from_slice(&(f64::from(i) * 0.002).to_be_bytes());
+            d.extend_from_slice(&7i32.to_be_bytes());
+            t.write_all(&packet(b'U', &d)).unwrap();
+            t.write_all(&text("tick")).unwrap();
+        }
+        let mut rest = [0u8; 64];
+        let _ = t.read(&mut rest);
+    });
+    let mut c = RtdeClient::connect(addr, T).expect("negotiates past text and a stray reply");
+    assert_eq!(c.controller_version().to_string(), "5.12.0.1234");
+    c.setup_outputs(&["timestamp", "robot_mode"], 500.0)
+        .expect("types with a trailing comma");
+    assert_eq!(c.output_recipes()[0].id, 7);
+    c.start().expect("start");
+    let (mut data, mut texts) = (Vec::new(), 0);
+    while data.len() < 3 {
+        match c.recv(T).expect("stream") {
+            Received::Data { recipe_id, values } => {
+                assert_eq!(recipe_id, 7);
+                data.push(values);
+            }
+            Received::Text { .. } => texts += 1,
+        }
+    }
+    assert_eq!(data[2], vec![Value::F64(0.004), Value::I32(7)]);
+    assert!(texts >= 2, "{texts}");
+    assert_eq!(c.unsolicited_replies(), 2);
+    drop(c);
+    h.join().unwrap();
+}

@@ -96,6 +96,8 @@ struct Rx {
     buf: Vec<u8>,
     outputs: RecipeBook,
     pending: VecDeque<Received>,
+    /// Reply packets that arrived when no request of their type was waiting (skipped).
+    unsolicited: u64,
 }
 
 impl Rx {
@@ -173,22 +175,34 @@ impl Rx {
         if let Some(r) = self.pending.pop_front() {
             return Ok(r);
         }
-        let p = self.next_packet(timeout, WHAT)?;
-        match p {
-            Packet::Data { recipe_id, values } => Ok(Received::Data { recipe_id, values }),
-            Packet::Text {
-                message,
-                source,
-                level,
-            } => Ok(Received::Text {
-                message,
-                source,
-                level,
-            }),
-            other => Err(RtdeError::Unexpected {
-                what: WHAT,
-                got: other.kind(),
-            }),
+        let deadline = deadline_after(timeout);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let p = self.next_packet(left, WHAT).map_err(|e| match e {
+                RtdeError::Timeout { what, .. } => RtdeError::Timeout {
+                    what,
+                    after: timeout,
+                },
+                e => e,
+            })?;
+            match p {
+                Packet::Data { recipe_id, values } => {
+                    return Ok(Received::Data { recipe_id, values })
+                }
+                Packet::Text {
+                    message,
+                    source,
+                    level,
+                } => {
+                    return Ok(Received::Text {
+                        message,
+                        source,
+                        level,
+                    })
+                }
+                // A reply no request is waiting for (see `transact_within`): skipped.
+                _ => self.unsolicited += 1,
+            }
         }
     }
 }
@@ -270,6 +284,7 @@ impl RtdeClient {
                 buf: Vec::new(),
                 outputs: RecipeBook::new(),
                 pending: VecDeque::new(),
+                unsolicited: 0,
             },
             tx: Tx {
                 stream,
@@ -357,6 +372,11 @@ impl RtdeClient {
         self.started
     }
 
+    /// Reply packets the controller sent that no request was waiting for (skipped, counted).
+    pub fn unsolicited_replies(&self) -> u64 {
+        self.rx.unsolicited
+    }
+
     pub fn output_recipes(&self) -> &[OutputRecipe] {
         &self.output_recipes
     }
@@ -399,12 +419,9 @@ impl RtdeClient {
                     level,
                 }),
                 p if p.packet_type() == want => return Ok(p),
-                other => {
-                    return Err(RtdeError::Unexpected {
-                        what,
-                        got: other.kind(),
-                    })
-                }
+                // A reply to nothing asked now (a controller may repeat one, or answer a pause
+                // late): not this request's answer, so it is skipped.
+                _ => self.rx.unsolicited += 1,
             }
         }
     }
@@ -605,6 +622,11 @@ impl RtdeReader {
     /// The next output data package or text message, waiting at most `timeout`.
     pub fn recv(&mut self, timeout: Duration) -> Result<Received, RtdeError> {
         self.rx.recv(timeout)
+    }
+
+    /// Reply packets no request was waiting for (skipped, counted).
+    pub fn unsolicited_replies(&self) -> u64 {
+        self.rx.unsolicited
     }
 
     pub fn output_recipes(&self) -> &[OutputRecipe] {
