@@ -10,6 +10,7 @@ pub mod mcap_reader;
 pub mod mcap_writer;
 pub mod normalize;
 pub mod recording_layout;
+pub mod resize;
 pub mod robot_demos;
 pub mod ros_image;
 pub mod ros_msg;

@@ -2,7 +2,7 @@
 //! PNG) and `sensor_msgs/msg/Image` (rgb8, bgr8, rgba8, bgra8, mono8) decoded to RGB, then the
 //! centre square crop and resize that `geometry::CameraModel::centre_square` folds into the
 //! intrinsics (crop offset ⌊(W − side)/2⌋, edge-aligned resize), so labels and pixels agree.
-use image::{imageops::FilterType, RgbImage};
+use image::RgbImage;
 
 use super::cdr::Value;
 
@@ -50,7 +50,8 @@ pub fn decode_compressed(msg: &Value) -> Result<RgbImage, ImageError> {
         },
         source,
     })?;
-    Ok(img.to_rgb8())
+    // No copy when the decoder gave RGB already (JPEG does); a conversion otherwise.
+    Ok(img.into_rgb8())
 }
 
 /// A raw `Image` message to RGB.
@@ -99,11 +100,11 @@ pub fn centre_square(img: &RgbImage, size: u32) -> RgbImage {
     let (w, h) = img.dimensions();
     let side = w.min(h);
     let (x0, y0) = ((w - side) / 2, (h - side) / 2);
-    let crop = image::imageops::crop_imm(img, x0, y0, side, side).to_image();
     if side == size {
-        crop
+        image::imageops::crop_imm(img, x0, y0, side, side).to_image()
     } else {
-        image::imageops::resize(&crop, size, size, FilterType::Triangle)
+        // = image::imageops::resize(&crop, size, size, FilterType::Triangle), bit for bit.
+        super::resize::crop_resize_triangle(img, x0, y0, side, size)
     }
 }
 

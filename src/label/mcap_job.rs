@@ -895,7 +895,11 @@ fn write_images(
     let mut ordinal = vec![0usize; arms.len()];
     let mut batch: Vec<(usize, usize, Value, bool)> = Vec::with_capacity(DECODE_BATCH);
     let mut done = 0u64;
-    let mut flush = |batch: &mut Vec<(usize, usize, Value, bool)>| -> Result<(), String> {
+    // Decoding batch N+1 (on the rayon threads) overlaps writing batch N (the HDF5 deflate of
+    // the stored images, single-threaded in the library); `pending` holds the decoded batch
+    // that is written next.
+    let mut pending: Vec<(usize, usize, image::RgbImage)> = Vec::new();
+    let decode = |batch: &[(usize, usize, Value, bool)]| -> Result<Vec<(usize, usize, image::RgbImage)>, String> {
         let decoded: Vec<Result<image::RgbImage, String>> = batch
             .par_iter()
             .map(|(a, _, v, compressed)| {
@@ -918,16 +922,38 @@ fn write_images(
                 Ok(ros_image::centre_square(&img, size as u32))
             })
             .collect();
-        for ((a, o, _, _), img) in batch.iter().zip(decoded) {
-            let img = img?;
-            for (demo, t) in &targets[*a][o] {
-                w.write_image(*demo, *a, *t, &img)
+        // The first failure in message order.
+        batch
+            .iter()
+            .zip(decoded)
+            .map(|((a, o, _, _), img)| img.map(|img| (*a, *o, img)))
+            .collect()
+    };
+    let write = |imgs: Vec<(usize, usize, image::RgbImage)>,
+                 w: &mut RobotDemosWriter,
+                 done: &mut u64|
+     -> Result<(), String> {
+        for (a, o, img) in imgs {
+            for (demo, t) in &targets[a][&o] {
+                w.write_image(*demo, a, *t, &img)
                     .map_err(|e| e.to_string())?;
-                done += 1;
+                *done += 1;
             }
         }
-        progress(Stage::Images, done, total);
+        Ok(())
+    };
+    let mut flush = |batch: &mut Vec<(usize, usize, Value, bool)>,
+                     last: bool|
+     -> Result<(), String> {
+        let previous = std::mem::take(&mut pending);
+        let (decoded, written) = rayon::join(|| decode(batch), || write(previous, w, &mut done));
+        written?;
+        pending = decoded?;
         batch.clear();
+        if last {
+            write(std::mem::take(&mut pending), w, &mut done)?;
+        }
+        progress(Stage::Images, done, total);
         Ok(())
     };
     rec.read(&topics, &mut |msg| {
@@ -944,11 +970,11 @@ fn write_images(
             }
         }
         if batch.len() >= DECODE_BATCH {
-            flush(&mut batch)?;
+            flush(&mut batch, false)?;
         }
         Ok(())
     })?;
-    flush(&mut batch).map_err(|message| McapJobError::NoData {
+    flush(&mut batch, true).map_err(|message| McapJobError::NoData {
         file: rec.path().display().to_string(),
         topic: topics.join(", "),
         message,
