@@ -8,8 +8,11 @@
 //! frames it was the largest cost of `fram-label mcap` (`perf`: 28 % of a run, more than the JPEG
 //! decoding). Here the taps and weights of every output row and column are computed once, with the
 //! same f32 operations in the same order, and the passes are plain loops over the RGB bytes of
-//! the crop (no cropped copy). The results are identical (tested against `image` on random
-//! images, down- and upscaling, odd sizes).
+//! the crop (no cropped copy): the vertical pass in fixed blocks of 16 bytes written transposed,
+//! the horizontal pass down the columns of all rows at once, in AVX2 where the CPU has it (no FMA:
+//! every product is rounded before its sum, as in `image`). The results are identical (tested
+//! against `image` on random images, down- and upscaling, odd sizes). A 640×480 frame to 224²:
+//! 0.79 ms against `image`'s 2.9 ms (the same minute, 2-core VM).
 use image::RgbImage;
 
 /// One output coordinate's input taps: the first input index and the normalised weights.
@@ -19,6 +22,7 @@ struct Taps {
 }
 
 /// `image`'s Triangle kernel.
+#[inline(always)]
 fn triangle(x: f32) -> f32 {
     if x.abs() < 1.0 {
         1.0 - x.abs()
@@ -29,6 +33,7 @@ fn triangle(x: f32) -> f32 {
 
 /// The taps of `image`'s `vertical_sample` / `horizontal_sample` for `n_in` → `n_out` (support
 /// 1 for the Triangle filter), with its arithmetic.
+#[inline(always)]
 fn taps(n_in: u32, n_out: u32) -> Vec<Taps> {
     let ratio = n_in as f32 / n_out as f32;
     let sratio = if ratio < 1.0 { 1.0 } else { ratio };
@@ -57,6 +62,7 @@ fn taps(n_in: u32, n_out: u32) -> Vec<Taps> {
 /// `x.clamp(0, 255).round() as u8` (round half away from zero, as `image`), without the libm
 /// `roundf` call that `f32::round` is on x86-64 without SSE4.1: for x in [0, 255] the
 /// truncation and the fractional part `x − ⌊x⌋` are exact in f32.
+#[inline(always)]
 fn round_u8(x: f32) -> u8 {
     let x = x.clamp(0.0, 255.0);
     let i = x as u32;
@@ -72,37 +78,66 @@ pub fn crop_resize_triangle(img: &RgbImage, x0: u32, y0: u32, side: u32, size: u
         side > 0 && size > 0 && x0 + side <= w && y0 + side <= h,
         "crop {side}² at ({x0}, {y0}) outside {w}×{h}, or an empty size"
     );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above). The same code with 8-wide vectors;
+        // FMA is not enabled, so every product is rounded before its sum, as in `image`.
+        return unsafe { crop_resize_avx2(img, x0, y0, side, size) };
+    }
+    crop_resize(img, x0, y0, side, size)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn crop_resize_avx2(img: &RgbImage, x0: u32, y0: u32, side: u32, size: u32) -> RgbImage {
+    crop_resize(img, x0, y0, side, size)
+}
+
+/// [`crop_resize_triangle`]'s body, inlined into each instruction-set variant.
+#[inline(always)]
+fn crop_resize(img: &RgbImage, x0: u32, y0: u32, side: u32, size: u32) -> RgbImage {
+    let w = img.width();
     let src = img.as_raw();
     let stride = w as usize * 3;
     let row_len = side as usize * 3;
     let col0 = x0 as usize * 3;
-    // Vertical pass: `size` rows of the crop's width, in f32 (no rounding, as `image`).
-    let vt = taps(side, size);
-    let mut tmp = vec![0f32; size as usize * row_len];
-    for (t, out) in vt.iter().zip(tmp.chunks_exact_mut(row_len)) {
-        for (i, &wt) in t.weights.iter().enumerate() {
-            let y = y0 as usize + t.first + i;
-            let row = &src[y * stride + col0..y * stride + col0 + row_len];
-            for (o, &v) in out.iter_mut().zip(row) {
-                *o += f32::from(v) * wt;
-            }
-        }
-    }
-    // Horizontal pass, clamped to [0, 255] and rounded half away from zero. The rows are
-    // transposed first, so that each output column's sums run along contiguous memory over all
-    // rows at once (the per-element sum order is unchanged: tap by tap from 0).
     let n = size as usize;
+    // Vertical pass, in f32 (no rounding, as `image`), written transposed: `cols[x·n + y]` is
+    // output row y at crop byte x, so that the horizontal pass below sums along contiguous
+    // memory over all rows at once. The crop's bytes go in blocks of `BLOCK` columns, each block
+    // over all output rows: its stores are `BLOCK` sequential streams and the source rows it
+    // reads stay in cache for the next block.
+    const BLOCK: usize = 16;
+    let vt = taps(side, size);
     let mut cols = vec![0f32; row_len * n];
-    const BLOCK: usize = 32;
-    for yb in (0..n).step_by(BLOCK) {
-        for xb in (0..row_len).step_by(BLOCK) {
-            for y in yb..(yb + BLOCK).min(n) {
-                for x in xb..(xb + BLOCK).min(row_len) {
-                    cols[x * n + y] = tmp[y * row_len + x];
+    for xb in (0..row_len).step_by(BLOCK) {
+        let width = BLOCK.min(row_len - xb);
+        for (y, t) in vt.iter().enumerate() {
+            let mut acc = [0f32; BLOCK];
+            for (i, &wt) in t.weights.iter().enumerate() {
+                let start = (y0 as usize + t.first + i) * stride + col0 + xb;
+                match <&[u8; BLOCK]>::try_from(&src[start..start + width]) {
+                    // A whole block: fixed length, so the loop is unrolled into vector code.
+                    Ok(px) => {
+                        for k in 0..BLOCK {
+                            acc[k] += f32::from(px[k]) * wt;
+                        }
+                    }
+                    Err(_) => {
+                        for (a, &v) in acc.iter_mut().zip(&src[start..start + width]) {
+                            *a += f32::from(v) * wt;
+                        }
+                    }
                 }
             }
+            for (k, &a) in acc[..width].iter().enumerate() {
+                cols[(xb + k) * n + y] = a;
+            }
         }
     }
+    // Horizontal pass, clamped to [0, 255] and rounded half away from zero; per output column
+    // and channel the sums run over every row at once (the per-element order is unchanged: tap
+    // by tap from 0).
     let ht = taps(side, size);
     let mut out = vec![0u8; n * n * 3];
     let mut acc = vec![0f32; n];
