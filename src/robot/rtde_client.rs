@@ -170,6 +170,24 @@ impl Rx {
         }
     }
 
+    /// [`Rx::next_packet`] for a wait of `timeout` that ends at `deadline` and spans several
+    /// packets: a timeout names the whole wait, not the part left of it.
+    fn next_packet_until(
+        &mut self,
+        deadline: Instant,
+        timeout: Duration,
+        what: &'static str,
+    ) -> Result<Packet, RtdeError> {
+        let left = deadline.saturating_duration_since(Instant::now());
+        self.next_packet(left, what).map_err(|e| match e {
+            RtdeError::Timeout { what, .. } => RtdeError::Timeout {
+                what,
+                after: timeout,
+            },
+            e => e,
+        })
+    }
+
     fn recv(&mut self, timeout: Duration) -> Result<Received, RtdeError> {
         const WHAT: &str = "receiving output data";
         if let Some(r) = self.pending.pop_front() {
@@ -177,15 +195,7 @@ impl Rx {
         }
         let deadline = deadline_after(timeout);
         loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let p = self.next_packet(left, WHAT).map_err(|e| match e {
-                RtdeError::Timeout { what, .. } => RtdeError::Timeout {
-                    what,
-                    after: timeout,
-                },
-                e => e,
-            })?;
-            match p {
+            match self.next_packet_until(deadline, timeout, WHAT)? {
                 Packet::Data { recipe_id, values } => {
                     return Ok(Received::Data { recipe_id, values })
                 }
@@ -397,15 +407,7 @@ impl RtdeClient {
         let want = request.packet_type();
         let deadline = deadline_after(timeout);
         loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let p = self.rx.next_packet(left, what).map_err(|e| match e {
-                RtdeError::Timeout { what, .. } => RtdeError::Timeout {
-                    what,
-                    after: timeout,
-                },
-                e => e,
-            })?;
-            match p {
+            match self.rx.next_packet_until(deadline, timeout, what)? {
                 Packet::Data { recipe_id, values } => {
                     self.rx.queue(Received::Data { recipe_id, values })
                 }
