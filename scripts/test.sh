@@ -3,6 +3,20 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
+# The CUDA build, compiled and linted against the PyPI CUDA 13.0 kit (no GPU needed), in the
+# background from here on, in its own target dir, so that it overlaps the venv installs; its
+# result is waited for at the end. Device code is compiled, never run, here: cicc and ptxas at
+# -O0 keep candle's kernels at about 4 of the 10 minutes they take optimised.
+bash scripts/install-cuda-build.sh
+mkdir -p target
+(
+  # shellcheck disable=SC1091
+  source .venv-cuda/env.sh
+  export NVCC_APPEND_FLAGS="-Xcicc -O0 -Xptxas -O0"
+  cargo clippy --locked --features cuda --lib --bins --target-dir target/cuda-check -- -D warnings
+) > target/cuda-check.log 2>&1 &
+cuda_pid=$!
+trap 'kill "$cuda_pid" 2>/dev/null || true' EXIT
 # The simulator venvs the fram-eval tests drive: LIBERO (.venv) and LIBERO-Plus (.venv-plus).
 bash scripts/setup-sim.sh
 bash scripts/setup-sim.sh --plus
@@ -15,3 +29,11 @@ echo "== cargo clippy"
 cargo clippy --all-targets --locked -- -D warnings
 echo "== cargo test"
 cargo test --locked
+echo "== cargo clippy --features cuda (started in the background; log: target/cuda-check.log)"
+if wait "$cuda_pid"; then
+  tail -n 1 target/cuda-check.log
+else
+  cat target/cuda-check.log
+  echo "the cuda build failed (above)" >&2
+  exit 1
+fi

@@ -302,3 +302,50 @@ fn init_writes_an_untrained_checkpoint_that_serves_and_is_never_overwritten() {
         before
     );
 }
+
+#[test]
+fn device_check_on_the_cpu_writes_a_passing_report_with_every_section() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("check");
+    let run = fram_train()
+        .current_dir(root())
+        .args([
+            "device-check",
+            "--device",
+            "cpu",
+            "--config",
+            "configs/tiny.toml",
+        ])
+        .args(["--steps", "10", "--batches", "4", "--latency-runs", "2"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("fram-train runs");
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(run.status.success(), "{log}");
+    let md = std::fs::read_to_string(out.join("device-check.md")).expect("report");
+    assert!(md.contains("Result: pass"), "{md}");
+    // Every comparison row in both dtypes, the training row, both latency rows.
+    for what in ["L_FM", "L_ORI", "chunk A_1", "trajectories", "gradients ("] {
+        assert_eq!(md.matches(what).count(), 2, "{what} in\n{md}");
+    }
+    assert!(md.contains("| 4 | F32 | 10 |"), "{md}");
+    assert!(md.contains("| F16 |"), "{md}");
+    // The labels it made for its training run stay in the work folder.
+    assert!(out
+        .join("work/labels/libero_spatial_task0_demo.labels.hdf5")
+        .exists());
+    // A bad request is refused before any work.
+    let bad = fram_train()
+        .current_dir(root())
+        .args(["device-check", "--device", "cpu", "--steps", "3", "--out"])
+        .arg(tmp.path().join("bad"))
+        .output()
+        .expect("fram-train runs");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("at least 10"));
+}

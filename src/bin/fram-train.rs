@@ -79,6 +79,40 @@ enum Cmd {
         #[arg(long)]
         identity_normalization: bool,
     },
+    /// Check a compute device against the CPU and measure it (what scripts/gpu-check.sh runs on
+    /// a GPU machine): the losses, the sampled chunk, the trajectories and one step's gradients
+    /// on the same random weights in f32 and bf16 (f16 on the CPU) against the CPU's f32, with
+    /// tolerances; a short training run per --batches in bf16 (loss finite and falling,
+    /// samples/s); the batch-1 chunk latency. Writes OUT/device-check.md; exits 1 when a
+    /// comparison or a training run fails.
+    DeviceCheck {
+        /// Device to check.
+        #[arg(long, value_enum, default_value = "cuda")]
+        device: DeviceArg,
+        /// Model and training settings (random weights replace its [weights]; --data its [data]).
+        #[arg(long, default_value = "configs/paper.toml")]
+        config: PathBuf,
+        /// LIBERO demo files/directories to train on (labelled into OUT/work/labels first).
+        #[arg(long, num_args = 1.., default_value = "tests/fixtures/libero")]
+        data: Vec<PathBuf>,
+        /// Report folder (device-check.md); scratch files go to OUT/work unless --work.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        work: Option<PathBuf>,
+        /// Optimiser steps per training run.
+        #[arg(long, default_value_t = 50)]
+        steps: u64,
+        /// Batch sizes of the training runs, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "8,64")]
+        batches: Vec<usize>,
+        /// Batch of the CPU comparison.
+        #[arg(long, default_value_t = 2)]
+        parity_batch: usize,
+        /// Timed chunks per dtype.
+        #[arg(long, default_value_t = 30)]
+        latency_runs: usize,
+    },
     /// Draw the curves of a run's metrics.jsonl to RUN/curves.png (or --out).
     Plot {
         run: PathBuf,
@@ -104,6 +138,30 @@ fn main() -> ExitCode {
             identity_normalization,
         }) => init(&config, &out, seed, identity_normalization),
         Some(Cmd::Plot { run, out }) => plot(&run, out),
+        Some(Cmd::DeviceCheck {
+            device,
+            config,
+            data,
+            out,
+            work,
+            steps,
+            batches,
+            parity_batch,
+            latency_runs,
+        }) => (|| {
+            let work = work.unwrap_or_else(|| out.join("work"));
+            let opts = fram::train::device_check::CheckOptions {
+                device: make_device(device)?,
+                config: ConfigFile::load(&config)?,
+                demos: data,
+                work,
+                steps,
+                batches,
+                parity_batch,
+                latency_runs,
+            };
+            device_check(&opts, &out)
+        })(),
         None => train(cli.train),
     };
     match r {
@@ -130,11 +188,7 @@ fn train(a: TrainArgs) -> Result<ExitCode> {
             config.display()
         );
     }
-    let device = match a.device {
-        DeviceArg::Cpu => Device::Cpu,
-        DeviceArg::Cuda => Device::new_cuda(0)
-            .context("--device cuda: build with `--features cuda` on a machine with CUDA")?,
-    };
+    let device = make_device(a.device)?;
     let run_dir = a
         .run_dir
         .unwrap_or_else(|| PathBuf::from("runs").join(config.file_stem().unwrap_or_default()));
@@ -178,6 +232,41 @@ fn train(a: TrainArgs) -> Result<ExitCode> {
     }
     println!("run {}", run_dir.display());
     Ok(ExitCode::SUCCESS)
+}
+
+fn make_device(d: DeviceArg) -> Result<Device> {
+    Ok(match d {
+        DeviceArg::Cpu => Device::Cpu,
+        DeviceArg::Cuda => Device::new_cuda(0)
+            .context("--device cuda: build with `--features cuda` on a machine with CUDA")?,
+    })
+}
+
+fn device_check(opts: &fram::train::device_check::CheckOptions, out: &Path) -> Result<ExitCode> {
+    if opts.steps < 10 {
+        bail!(
+            "--steps {}: the training check needs at least 10",
+            opts.steps
+        );
+    }
+    if opts.batches.is_empty() || opts.batches.contains(&0) {
+        bail!("--batches: give one or more batch sizes above 0, e.g. 8,64");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let report =
+        fram::train::device_check::check(opts, &mut |line| eprintln!("device-check: {line}"))?;
+    let path = out.join("device-check.md");
+    let text = report.markdown();
+    let tmp = path.with_extension("md.tmp");
+    std::fs::write(&tmp, &text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    print!("{text}");
+    println!("\nwrote {}", path.display());
+    Ok(if report.passed() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 fn plot(run: &Path, out: Option<PathBuf>) -> Result<ExitCode> {
