@@ -31,6 +31,35 @@ pub const ACTION_PER_ARM: usize = 7;
 /// Joints per arm.
 pub const JOINTS_PER_ARM: usize = 6;
 
+/// One S×S RGB frame as its stored HDF5 chunk: the zlib stream of HDF5's deflate filter.
+#[derive(Debug, Clone)]
+pub struct CompressedFrame {
+    /// (width, height) of the frame.
+    dims: (u32, u32),
+    zlib: Vec<u8>,
+}
+
+/// Compresses a square RGB frame into its stored chunk, at the level of the image datasets
+/// (deflate 1). Pure, so frames can be compressed in parallel; [`RobotDemosWriter::write_frame`]
+/// stores the result.
+pub fn compress_frame(img: &image::RgbImage) -> CompressedFrame {
+    use std::io::Write as _;
+    let raw = img.as_raw();
+    let mut z = flate2::write::ZlibEncoder::new(
+        Vec::with_capacity(raw.len() / 2),
+        flate2::Compression::new(DEFLATE_LEVEL),
+    );
+    z.write_all(raw)
+        .expect("compressing into memory cannot fail");
+    CompressedFrame {
+        dims: img.dimensions(),
+        zlib: z.finish().expect("compressing into memory cannot fail"),
+    }
+}
+
+/// The deflate level of the image datasets.
+const DEFLATE_LEVEL: u32 = 1;
+
 /// FNV-1a 64 over the little-endian bytes of `actions` then `joint_states` (both row-major): the
 /// per-demo hash whose combination (as [`crate::label::job::file_pose_hash`] combines LIBERO's)
 /// is a robot label file's `source_pose_hash`.
@@ -224,7 +253,7 @@ impl RobotDemosWriter {
                 .new_dataset::<u8>()
                 .shape([t, s, s, 3])
                 .chunk([1, s, s, 3])
-                .deflate(1)
+                .deflate(DEFLATE_LEVEL as u8)
                 .create(name.as_str())
                 .map_err(|e| ctx.h5(&format!("{obs_path}/{name}"), e))?;
             images.push(ds);
@@ -240,6 +269,8 @@ impl RobotDemosWriter {
     }
 
     /// Writes frame `t` of view `view` (arm order) of demo `demo`: an upright S×S RGB image.
+    /// Compresses it here; [`compress_frame`] + [`Self::write_frame`] do the same in two steps,
+    /// so that callers can compress frames in parallel.
     pub fn write_image(
         &mut self,
         demo: usize,
@@ -247,33 +278,64 @@ impl RobotDemosWriter {
         t: usize,
         img: &image::RgbImage,
     ) -> Result<(), DataError> {
+        self.write_frame(demo, view, t, &compress_frame(img))
+    }
+
+    /// Writes a frame that [`compress_frame`] made: the stored chunk as it is (HDF5's direct
+    /// chunk write; readers see a deflate-filtered dataset as with [`Self::write_image`]).
+    pub fn write_frame(
+        &mut self,
+        demo: usize,
+        view: usize,
+        t: usize,
+        frame: &CompressedFrame,
+    ) -> Result<(), DataError> {
         let s = self.info.image_size;
+        let path = self.image_path(demo, view);
         let ctx = self.h5.ctx();
         let d = self
             .demos
             .get_mut(demo)
             .ok_or_else(|| ctx.invalid("data", format!("no demo with index {demo}")))?;
-        let path = format!(
-            "data/{}/obs/{}_rgb",
-            d.name,
-            self.info.views.get(view).map_or("?", String::as_str)
-        );
         if view >= d.images.len() || t >= d.frames {
             return Err(ctx.invalid(&path, format!("frame {t} of view {view} is out of range")));
         }
-        if img.dimensions() != (s as u32, s as u32) {
+        if frame.dims != (s as u32, s as u32) {
             return Err(ctx.invalid(
                 &path,
-                format!("image is {:?}, expected {s}×{s}", img.dimensions()),
+                format!("frame is {:?}, expected {s}×{s}", frame.dims),
             ));
         }
-        let arr = ndarray::ArrayView4::from_shape((1, s, s, 3), img.as_raw().as_slice())
-            .map_err(|e| ctx.invalid(&path, e))?;
-        d.images[view]
-            .write_slice(arr, (t..t + 1, .., .., ..))
-            .map_err(|e| ctx.h5(&path, e))?;
+        let offset: [hdf5_sys::h5::hsize_t; 4] = [t as u64, 0, 0, 0];
+        let id = d.images[view].id();
+        // SAFETY: `id` is an open dataset of this file with chunks [1, S, S, 3] and the deflate
+        // filter; `offset` names one chunk of it; `frame.zlib` is that chunk's filtered bytes.
+        let rc = hdf5::sync::sync(|| unsafe {
+            hdf5_sys::h5d::H5Dwrite_chunk(
+                id,
+                hdf5_sys::h5p::H5P_DEFAULT,
+                0,
+                offset.as_ptr(),
+                frame.zlib.len(),
+                frame.zlib.as_ptr().cast(),
+            )
+        });
+        if rc < 0 {
+            return Err(ctx.invalid(
+                &path,
+                format!("HDF5 could not write the chunk of frame {t} (H5Dwrite_chunk)"),
+            ));
+        }
         d.written[view][t] = true;
         Ok(())
+    }
+
+    fn image_path(&self, demo: usize, view: usize) -> String {
+        format!(
+            "data/{}/obs/{}_rgb",
+            self.demos.get(demo).map_or("?", |d| d.name.as_str()),
+            self.info.views.get(view).map_or("?", String::as_str)
+        )
     }
 
     /// Writes `num_demos`/`total`, closes and renames the file into place. Refuses a file with an

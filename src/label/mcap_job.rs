@@ -23,7 +23,9 @@ use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWrite
 use crate::data::libero::{DataError, LiberoFile};
 use crate::data::mcap_reader::{McapError, Message, Recording, Truncation};
 use crate::data::recording_layout::{Arm, GripperType, Layout, Resample};
-use crate::data::robot_demos::{self, FileInfo, RobotDemo, RobotDemosWriter};
+use crate::data::robot_demos::{
+    self, compress_frame, CompressedFrame, FileInfo, RobotDemo, RobotDemosWriter,
+};
 use crate::data::ros_image;
 use crate::data::ros_msg::normalize_type_name;
 use crate::geometry::camera::Lens;
@@ -895,12 +897,11 @@ fn write_images(
     let mut ordinal = vec![0usize; arms.len()];
     let mut batch: Vec<(usize, usize, Value, bool)> = Vec::with_capacity(DECODE_BATCH);
     let mut done = 0u64;
-    // Decoding batch N+1 (on the rayon threads) overlaps writing batch N (the HDF5 deflate of
-    // the stored images, single-threaded in the library); `pending` holds the decoded batch
-    // that is written next.
-    let mut pending: Vec<(usize, usize, image::RgbImage)> = Vec::new();
-    let decode = |batch: &[(usize, usize, Value, bool)]| -> Result<Vec<(usize, usize, image::RgbImage)>, String> {
-        let decoded: Vec<Result<image::RgbImage, String>> = batch
+    // Decoding, cropping, resizing and compressing batch N+1 (on the rayon threads) overlaps
+    // writing batch N (HDF5's direct chunk writes); `pending` holds the batch written next.
+    let mut pending: Vec<(usize, usize, CompressedFrame)> = Vec::new();
+    let decode = |batch: &[(usize, usize, Value, bool)]| -> Result<Vec<(usize, usize, CompressedFrame)>, String> {
+        let decoded: Vec<Result<CompressedFrame, String>> = batch
             .par_iter()
             .map(|(a, _, v, compressed)| {
                 let img = if *compressed {
@@ -919,7 +920,7 @@ fn write_images(
                         arms[*a].spec.camera.info_topic
                     ));
                 }
-                Ok(ros_image::centre_square(&img, size as u32))
+                Ok(compress_frame(&ros_image::centre_square(&img, size as u32)))
             })
             .collect();
         // The first failure in message order.
@@ -929,13 +930,13 @@ fn write_images(
             .map(|((a, o, _, _), img)| img.map(|img| (*a, *o, img)))
             .collect()
     };
-    let write = |imgs: Vec<(usize, usize, image::RgbImage)>,
+    let write = |imgs: Vec<(usize, usize, CompressedFrame)>,
                  w: &mut RobotDemosWriter,
                  done: &mut u64|
      -> Result<(), String> {
         for (a, o, img) in imgs {
             for (demo, t) in &targets[a][&o] {
-                w.write_image(*demo, a, *t, &img)
+                w.write_frame(*demo, a, *t, &img)
                     .map_err(|e| e.to_string())?;
                 *done += 1;
             }
