@@ -124,12 +124,16 @@ pub struct Report {
     pub parity: Vec<Parity>,
     pub train: Vec<TrainCheck>,
     pub latency: Vec<Latency>,
+    /// Sections that could not run, with the reason.
+    pub errors: Vec<String>,
     pub seconds: f64,
 }
 
 impl Report {
     pub fn passed(&self) -> bool {
-        self.parity.iter().all(Parity::pass) && self.train.iter().all(TrainCheck::pass)
+        self.errors.is_empty()
+            && self.parity.iter().all(Parity::pass)
+            && self.train.iter().all(TrainCheck::pass)
     }
 
     pub fn markdown(&self) -> String {
@@ -147,6 +151,12 @@ impl Report {
         }
         for l in &self.libraries {
             s.push_str(&format!("- `{l}`\n"));
+        }
+        if !self.errors.is_empty() {
+            s.push_str("\n## Sections that could not run\n\n");
+            for e in &self.errors {
+                s.push_str(&format!("- {e}\n"));
+            }
         }
         s.push_str("\n## Parity with the CPU (f32 reference)\n\n| quantity | dtype | rel. L2 error | tolerance | worst parameter | |\n|---|---|---|---|---|---|\n");
         for p in &self.parity {
@@ -212,29 +222,52 @@ pub fn check(opts: &CheckOptions, say: &mut dyn FnMut(&str)) -> Result<Report, D
     let t0 = Instant::now();
     let cfg = &opts.config.model;
     let reduced = reduced_dtype(&opts.device);
-    say(&format!("parity: {} vs CPU f32", device_name(&opts.device)));
-    let parity = parity(cfg, &opts.device, opts.parity_batch, reduced)?;
+    // A section that cannot run (an op without a kernel for this device or dtype, say) is
+    // recorded and the others still run: one GPU session should show everything at once.
+    let mut errors = Vec::new();
+    let mut parity_rows = Vec::new();
+    for dtype in [DType::F32, reduced] {
+        say(&format!(
+            "parity: {} {dtype:?} vs CPU f32",
+            device_name(&opts.device)
+        ));
+        match parity(cfg, &opts.device, opts.parity_batch, dtype) {
+            Ok(rows) => parity_rows.extend(rows),
+            Err(e) => errors.push(format!("parity in {dtype:?}: {e}")),
+        }
+    }
     let mut latency = Vec::new();
     for dtype in [DType::F32, reduced] {
         say(&format!("latency: {dtype:?}"));
-        latency.push(chunk_latency(cfg, &opts.device, dtype, opts.latency_runs)?);
+        match chunk_latency(cfg, &opts.device, dtype, opts.latency_runs) {
+            Ok(l) => latency.push(l),
+            Err(e) => errors.push(format!("latency in {dtype:?}: {e}")),
+        }
     }
     let labels = opts.work.join("labels");
     say(&format!("labelling into {}", labels.display()));
-    label(&opts.demos, &labels)?;
     let mut train = Vec::new();
-    for &batch in &opts.batches {
-        say(&format!("training: batch {batch}, {} steps", opts.steps));
-        train.push(train_run(opts, &labels, batch, reduced)?);
+    match label(&opts.demos, &labels) {
+        Err(e) => errors.push(format!("training skipped: {e}")),
+        Ok(()) => {
+            for &batch in &opts.batches {
+                say(&format!("training: batch {batch}, {} steps", opts.steps));
+                match train_run(opts, &labels, batch, reduced) {
+                    Ok(t) => train.push(t),
+                    Err(e) => errors.push(e.to_string()),
+                }
+            }
+        }
     }
     Ok(Report {
         device: device_name(&opts.device),
         libraries: cuda_libraries(),
         preset: format!("{:?} model", cfg.variant),
         image_size: cfg.image_size,
-        parity,
+        parity: parity_rows,
         train,
         latency,
+        errors,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
@@ -461,7 +494,7 @@ fn parity(
     cfg: &FramConfig,
     dev: &Device,
     batch: usize,
-    reduced: DType,
+    dtype: DType,
 ) -> Result<Vec<Parity>, DeviceCheckError> {
     let cpu_vm = VarMap::new();
     let cpu = Fram::new(
@@ -469,44 +502,41 @@ fn parity(
         seeded_var_builder(&cpu_vm, 14, DType::F32, &Device::Cpu),
     )?;
     // The starting values: a training-mode forward pass moves the batch-norm statistics, so
-    // each side starts again from these.
+    // the device starts from these too.
     let start = snapshot(&cpu_vm)?;
-    let dev_vm = VarMap::new();
-    let vb = VarBuilder::from_varmap(&dev_vm, DType::F32, dev);
     let b = Batch::random(cfg, batch)?;
     let reference = outputs(&cpu, &cpu_vm, &b)?;
-    let on_dev = b.to(dev)?;
+    let dev_vm = VarMap::new();
+    let fram = Fram::new(cfg, VarBuilder::from_varmap(&dev_vm, DType::F32, dev))?
+        .with_compute_dtype(dtype)?;
+    restore(&dev_vm, &start)?;
+    let got = outputs(&fram, &dev_vm, &b.to(dev)?)?;
     let mut out = Vec::new();
-    for dtype in [DType::F32, reduced] {
-        let fram = Fram::new(cfg, vb.clone())?.with_compute_dtype(dtype)?;
-        restore(&dev_vm, &start)?;
-        let got = outputs(&fram, &dev_vm, &on_dev)?;
-        let names = ["loss (Eq. 5 total)", "L_FM", "L_BC", "L_KP", "L_ORI"];
-        for (i, n) in names.iter().enumerate() {
-            out.push(Parity {
-                what: n.to_string(),
-                dtype,
-                rel: rel_l2(&got.losses[i..=i], &reference.losses[i..=i]),
-                tol: tolerance(dtype, false),
-                worst: None,
-            });
-        }
+    let names = ["loss (Eq. 5 total)", "L_FM", "L_BC", "L_KP", "L_ORI"];
+    for (i, n) in names.iter().enumerate() {
         out.push(Parity {
-            what: "chunk A_1 (same A_0)".into(),
+            what: n.to_string(),
             dtype,
-            rel: rel_l2(&got.chunk, &reference.chunk),
+            rel: rel_l2(&got.losses[i..=i], &reference.losses[i..=i]),
             tol: tolerance(dtype, false),
             worst: None,
         });
-        out.push(Parity {
-            what: "trajectories ẑ".into(),
-            dtype,
-            rel: rel_l2(&got.traj, &reference.traj),
-            tol: tolerance(dtype, false),
-            worst: None,
-        });
-        out.push(gradient_parity(&got.grads, &reference.grads, dtype));
     }
+    out.push(Parity {
+        what: "chunk A_1 (same A_0)".into(),
+        dtype,
+        rel: rel_l2(&got.chunk, &reference.chunk),
+        tol: tolerance(dtype, false),
+        worst: None,
+    });
+    out.push(Parity {
+        what: "trajectories ẑ".into(),
+        dtype,
+        rel: rel_l2(&got.traj, &reference.traj),
+        tol: tolerance(dtype, false),
+        worst: None,
+    });
+    out.push(gradient_parity(&got.grads, &reference.grads, dtype));
     Ok(out)
 }
 
@@ -615,6 +645,9 @@ fn train_run(
         Precision::Bf16
     };
     t.epochs = 100_000;
+    // No validation runs; one demo per task is held out only because the split needs one (the
+    // paper's 5 would leave the 3-demo fixture nothing to train on).
+    t.val_episodes_per_task = 1;
     t.val_every = 0;
     t.checkpoint_every = 0;
     t.last_every = opts.steps as usize + 1;
@@ -701,7 +734,8 @@ mod tests {
     #[test]
     fn a_device_copy_computes_what_the_cpu_computes_and_f16_stays_within_tolerance() {
         let cfg = FramConfig::tiny(crate::model::Variant::Fram);
-        let p = parity(&cfg, &Device::Cpu, 2, DType::F16).expect("parity");
+        let mut p = parity(&cfg, &Device::Cpu, 2, DType::F32).expect("parity");
+        p.extend(parity(&cfg, &Device::Cpu, 2, DType::F16).expect("parity"));
         let f32_rows: Vec<_> = p.iter().filter(|p| p.dtype == DType::F32).collect();
         assert!(f32_rows.len() >= 8);
         for r in &f32_rows {
@@ -712,5 +746,35 @@ mod tests {
             assert!(r.rel > 0.0, "f16 must differ from f32: {}", r.what);
             assert!(r.pass(), "{} {:e} > {:e}", r.what, r.rel, r.tol);
         }
+    }
+
+    #[test]
+    fn a_section_that_cannot_run_is_reported_and_the_others_still_run() {
+        let config = ConfigFile::load(Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs/tiny.toml"
+        )))
+        .expect("tiny.toml");
+        let tmp = tempfile::tempdir().expect("tmp");
+        let opts = CheckOptions {
+            device: Device::Cpu,
+            config,
+            demos: vec![tmp.path().join("missing.hdf5")],
+            work: tmp.path().join("work"),
+            steps: 10,
+            batches: vec![2],
+            parity_batch: 1,
+            latency_runs: 1,
+        };
+        let r = check(&opts, &mut |_| {}).expect("a report");
+        assert!(!r.passed());
+        assert_eq!(r.errors.len(), 1, "{:?}", r.errors);
+        assert!(r.errors[0].contains("training skipped"), "{:?}", r.errors);
+        assert!(r.errors[0].contains("missing.hdf5"), "{:?}", r.errors);
+        assert!(r.markdown().contains("could not run"));
+        assert!(r.markdown().contains("Result: FAIL"));
+        assert_eq!(r.latency.len(), 2);
+        assert!(r.train.is_empty());
+        assert!(r.parity.len() >= 16 && r.parity.iter().all(Parity::pass));
     }
 }
