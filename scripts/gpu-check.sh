@@ -79,8 +79,12 @@ run() {
   mkdir -p "$out"
   local report="$out/gpu-check.md" log="$out/gpu-check.log"
   : > "$log"
-  # The sonames the binary links (libcuda.so.1 comes with the driver).
-  mapfile -t needed < <(readelf -d "$bin" | sed -n 's/.*Shared library: \[\(lib\(cu\|nvrtc\)[^]]*\)\].*/\1/p')
+  # The CUDA sonames the binary links (libcuda.so.1 comes with the driver), plus what readelf
+  # reads from the binary where binutils are installed.
+  local needed=(libcublas.so.13 libcublasLt.so.13 libcudart.so.13 libcurand.so.10 libnvrtc.so.13)
+  if command -v readelf >/dev/null 2>&1; then
+    mapfile -t -O "${#needed[@]}" needed < <(readelf -d "$bin" | sed -n 's/.*Shared library: \[\(lib\(cu\|nvrtc\)[^]]*\)\].*/\1/p' | grep -v '^libcuda\.so')
+  fi
   local dirs
   dirs="$(find_libs "${needed[@]}" libnvrtc-builtins.so.13.0 | paste -sd:)"
   export LD_LIBRARY_PATH="${dirs}${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
@@ -104,6 +108,7 @@ run() {
     exit 1
   fi
   local rc=0
+  rm -f "$out/fram/device-check.md"
   timeout 420 "$bin" device-check --device "${FRAM_GPU_DEVICE:-cuda}" --config "${FRAM_GPU_CONFIG:-configs/paper.toml}" \
     --latency-runs "${FRAM_GPU_LATENCY_RUNS:-30}" \
     --data tests/fixtures/libero --out "$out/fram" --work "${TMPDIR:-/tmp}/fram-gpu-check" \
@@ -136,7 +141,7 @@ torch_reference() {
     return 0
   fi
   local batch="${FRAM_GPU_BATCHES##*,}"; batch="${batch:-64}"
-  timeout 240 "$py" "$ref" --bench --device cuda --train-batch "$batch" > "$out/torch.txt" 2>&1 || true
+  timeout 150 "$py" -u "$ref" --bench --device cuda --train-batch "$batch" > "$out/torch.txt" 2>&1 || true
   "$py" - "$out/torch.txt" "$out/fram/device-check.md" "$batch" >> "$report" <<'PY'
 import re, sys
 torch_txt, fram_md, batch = open(sys.argv[1]).read(), sys.argv[2], sys.argv[3]
