@@ -21,9 +21,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use fram::model::{
-    trainable_vars, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
-};
+use fram::model::{trainable_vars, Fram, FramConfig, LossWeights, Variant};
+use fram::train::device_check::RandomBatch;
 use fram::train::optim::{backbone_groups, Adam, AdamConfig, Ema};
 
 /// Batch of the training step.
@@ -266,49 +265,6 @@ impl Model {
     }
 }
 
-/// Random inputs of one batch.
-struct Inputs {
-    images: Tensor,
-    state: Tensor,
-    text_tokens: Tensor,
-    text_emb: Tensor,
-    actions: Tensor,
-    action_mask: Tensor,
-    traj: Tensor,
-    traj_valid: Tensor,
-    a0: Tensor,
-    tau: Tensor,
-}
-
-impl Inputs {
-    fn new(cfg: &FramConfig, b: usize, dev: &Device) -> candle_core::Result<Self> {
-        let (v, s, k, h) = (cfg.views.len(), cfg.image_size, cfg.k, cfg.horizon);
-        let td = cfg.text.hidden_size;
-        let t = cfg.text.max_position_embeddings;
-        Ok(Self {
-            images: Tensor::rand(0f32, 1.0, (b, v, 3, s, s), dev)?,
-            state: Tensor::randn(0f32, 1.0, (b, cfg.state_dim), dev)?,
-            text_tokens: Tensor::randn(0f32, 1.0, (b, t, td), dev)?,
-            text_emb: Tensor::randn(0f32, 1.0, (b, td), dev)?,
-            actions: Tensor::rand(-1f32, 1.0, (b, h, cfg.action_dim), dev)?,
-            action_mask: Tensor::ones((b, h), DType::F32, dev)?,
-            traj: Tensor::rand(-1f32, 1.0, (b, v, k, FramConfig::POINT_DIM), dev)?,
-            traj_valid: Tensor::ones((b, v, k), DType::F32, dev)?,
-            a0: Tensor::randn(0f32, 1.0, (b, h, cfg.action_dim), dev)?,
-            tau: Tensor::rand(0f32, 1.0, b, dev)?,
-        })
-    }
-
-    fn obs(&self) -> Observation<'_> {
-        Observation {
-            images: &self.images,
-            state: &self.state,
-            text_tokens: &self.text_tokens,
-            text_emb: &self.text_emb,
-        }
-    }
-}
-
 // ---------------------------------------------------------------------------------------------
 // 1. Batch-1 latency of one action chunk.
 // ---------------------------------------------------------------------------------------------
@@ -333,7 +289,7 @@ fn bench_latency(
 ) -> candle_core::Result<Latency> {
     let dev = Device::Cpu;
     let m = Model::new(cfg, &dev);
-    let inp = Inputs::new(cfg, 1, &dev)?;
+    let inp = RandomBatch::random(cfg, 1)?;
     let steps = cfg.flow_steps;
     let dt = 1.0 / steps as f64;
     let (mut enc, mut flow, mut total) = (Vec::new(), Vec::new(), Vec::new());
@@ -401,22 +357,14 @@ fn bench_train(
         ..base.clone()
     };
     let m = Model::new(&cfg, &dev);
-    let inp = Inputs::new(&cfg, TRAIN_BATCH, &dev)?;
+    let inp = RandomBatch::random(&cfg, TRAIN_BATCH)?;
     // fram-train's optimiser: the paper's learning rates (backbone 2e-5, rest 4e-4), clipping
     // at 1.0, and the EMA update after each step.
     let vars = m.trainable();
     let mut opt = Adam::new(backbone_groups(&vars, 2e-5, 4e-4), AdamConfig::default())?;
     let mut ema = Ema::new(&vars, 0.995)?;
-    let tg = Targets {
-        actions: &inp.actions,
-        action_mask: &inp.action_mask,
-        traj: &inp.traj,
-        traj_valid: &inp.traj_valid,
-    };
-    let flow = FlowNoise {
-        a0: &inp.a0,
-        tau: &inp.tau,
-    };
+    let tg = inp.targets();
+    let flow = inp.noise();
     let w = LossWeights::default();
     let (mut fw, mut bw, mut op) = (Vec::new(), Vec::new(), Vec::new());
     let mut first = 0.0;

@@ -317,22 +317,23 @@ pub fn cuda_libraries() -> Vec<String> {
     libs
 }
 
-/// Random inputs of one batch, made on the CPU (so that both sides see the same numbers).
-struct Batch {
-    images: Tensor,
-    state: Tensor,
-    text_tokens: Tensor,
-    text_emb: Tensor,
-    actions: Tensor,
-    action_mask: Tensor,
-    traj: Tensor,
-    traj_valid: Tensor,
-    a0: Tensor,
-    tau: Tensor,
+/// Random inputs of one batch (text cached), made on the CPU so that every device sees the same
+/// numbers; also the inputs of `benches/model.rs`.
+pub struct RandomBatch {
+    pub images: Tensor,
+    pub state: Tensor,
+    pub text_tokens: Tensor,
+    pub text_emb: Tensor,
+    pub actions: Tensor,
+    pub action_mask: Tensor,
+    pub traj: Tensor,
+    pub traj_valid: Tensor,
+    pub a0: Tensor,
+    pub tau: Tensor,
 }
 
-impl Batch {
-    fn random(cfg: &FramConfig, b: usize) -> candle_core::Result<Self> {
+impl RandomBatch {
+    pub fn random(cfg: &FramConfig, b: usize) -> candle_core::Result<Self> {
         let dev = &Device::Cpu;
         let (v, s, k, h) = (cfg.views.len(), cfg.image_size, cfg.k, cfg.horizon);
         let td = cfg.text.hidden_size;
@@ -351,7 +352,7 @@ impl Batch {
         })
     }
 
-    fn to(&self, dev: &Device) -> candle_core::Result<Self> {
+    pub fn to(&self, dev: &Device) -> candle_core::Result<Self> {
         Ok(Self {
             images: self.images.to_device(dev)?,
             state: self.state.to_device(dev)?,
@@ -366,7 +367,7 @@ impl Batch {
         })
     }
 
-    fn obs(&self) -> Observation<'_> {
+    pub fn obs(&self) -> Observation<'_> {
         Observation {
             images: &self.images,
             state: &self.state,
@@ -375,7 +376,7 @@ impl Batch {
         }
     }
 
-    fn targets(&self) -> Targets<'_> {
+    pub fn targets(&self) -> Targets<'_> {
         Targets {
             actions: &self.actions,
             action_mask: &self.action_mask,
@@ -384,7 +385,7 @@ impl Batch {
         }
     }
 
-    fn noise(&self) -> FlowNoise<'_> {
+    pub fn noise(&self) -> FlowNoise<'_> {
         FlowNoise {
             a0: &self.a0,
             tau: &self.tau,
@@ -408,7 +409,7 @@ fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
         .to_vec1()
 }
 
-fn outputs(fram: &Fram, varmap: &VarMap, b: &Batch) -> candle_core::Result<Outputs> {
+fn outputs(fram: &Fram, varmap: &VarMap, b: &RandomBatch) -> candle_core::Result<Outputs> {
     // The chunk first: inference reads the batch-norm statistics that the training-mode loss
     // below then updates.
     let (chunk, cond) = fram.sample(&b.obs(), &b.a0)?;
@@ -504,7 +505,7 @@ fn parity(
     // The starting values: a training-mode forward pass moves the batch-norm statistics, so
     // the device starts from these too.
     let start = snapshot(&cpu_vm)?;
-    let b = Batch::random(cfg, batch)?;
+    let b = RandomBatch::random(cfg, batch)?;
     let reference = outputs(&cpu, &cpu_vm, &b)?;
     let dev_vm = VarMap::new();
     let fram = Fram::new(cfg, VarBuilder::from_varmap(&dev_vm, DType::F32, dev))?
@@ -582,7 +583,7 @@ fn chunk_latency(
     let vm = VarMap::new();
     let fram =
         Fram::new(cfg, seeded_var_builder(&vm, 15, DType::F32, dev))?.with_compute_dtype(dtype)?;
-    let b = Batch::random(cfg, 1)?.to(dev)?;
+    let b = RandomBatch::random(cfg, 1)?.to(dev)?;
     let mut times = Vec::new();
     for i in 0..runs + 3 {
         let t = Instant::now();
