@@ -179,7 +179,7 @@ impl Geom {
 }
 
 /// The elements of an f32 CPU storage under `l`, contiguous (borrowed when they already are).
-fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<Cow<'a, [f32]>> {
+pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<Cow<'a, [f32]>> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),
         _ => bail!("{op}: expected an f32 tensor"),

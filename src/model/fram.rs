@@ -6,6 +6,7 @@
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
+use super::bcast;
 use super::config::FramConfig;
 use super::layers::{
     cast_like, linear, sincos_2d, timestep_embedding, DecoderLayer, LayerNorm, Linear, Mlp,
@@ -122,9 +123,7 @@ impl VisionEncoder {
         let gb = self.film.forward(e)?;
         let gamma = gb.narrow(1, 0, self.d_v)?.unsqueeze(1)?;
         let beta = gb.narrow(1, self.d_v, self.d_v)?.unsqueeze(1)?;
-        let f = tokens
-            .broadcast_mul(&(gamma + 1.0)?)?
-            .broadcast_add(&beta)?; // F_t^v
+        let f = bcast::add(&bcast::mul(&tokens, &(gamma + 1.0)?)?, &beta)?; // F_t^v
         Ok((f, h, w))
     }
 }
@@ -176,17 +175,14 @@ impl TrajectoryDecoder {
         let b = f.dim(0)?;
         let memory = Tensor::cat(
             &[
-                &f.broadcast_add(pos)?,
+                &bcast::add(f, pos)?,
                 &self.lang.forward(lang)?,
                 &self.state.forward(s)?.unsqueeze(1)?,
             ],
             1,
         )?;
         let (k, w) = self.queries.dims2()?;
-        let mut x = cast_like(&self.queries, f)?
-            .unsqueeze(0)?
-            .broadcast_as((b, k, w))?
-            .contiguous()?;
+        let mut x = bcast::expand(&cast_like(&self.queries, f)?.unsqueeze(0)?, (b, k, w))?;
         for l in &self.layers {
             x = l.forward(&x, &memory, None)?;
         }
@@ -278,11 +274,10 @@ impl ExpertBlock {
         let gb = self.film.forward(cond)?;
         let gamma = gb.narrow(1, 0, w)?.unsqueeze(1)?;
         let beta = gb.narrow(1, w, w)?.unsqueeze(1)?;
-        let y = self
-            .norm_film
-            .forward(x)?
-            .broadcast_mul(&(gamma + 1.0)?)?
-            .broadcast_add(&beta)?;
+        let y = bcast::add(
+            &bcast::mul(&self.norm_film.forward(x)?, &(gamma + 1.0)?)?,
+            &beta,
+        )?;
         let mut x = (x + self.film_mlp.forward(&y)?)?;
         let n = self.norm_sa.forward(&x)?;
         x = (&x + self.sa.forward(&n, &n, None)?)?;
@@ -351,7 +346,7 @@ impl ActionExpert {
         let emb_tau = timestep_embedding(tau, self.width, tau.device())?.to_dtype(a_tau.dtype())?;
         let c = ((&cache.c + self.cond_tau.forward(&emb_tau)?)? + &cache.e)?.gelu()?;
         let x = self.act_in.forward(a_tau)?;
-        let mut x = x.broadcast_add(&cast_like(&self.pos, &x)?)?;
+        let mut x = bcast::add(&x, &cast_like(&self.pos, &x)?)?;
         for (b, kv) in self.blocks.iter().zip(&cache.kv) {
             x = b.forward(&x, &c, kv.as_ref())?;
         }
@@ -576,9 +571,10 @@ impl Fram {
             }
             let (proj, pos_emb) = self.traj_tokens.as_ref().ok_or_else(missing)?;
             let k = self.cfg.k;
-            let t = proj
-                .forward(&z_sg.reshape((b, v * k, P))?)?
-                .broadcast_add(&cast_like(pos_emb, &z_sg)?)?;
+            let t = bcast::add(
+                &proj.forward(&z_sg.reshape((b, v * k, P))?)?,
+                &cast_like(pos_emb, &z_sg)?,
+            )?;
             tokens = Some(t);
             traj = Some(z.to_dtype(DType::F32)?);
         }

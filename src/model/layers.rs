@@ -3,9 +3,11 @@
 //!
 //! Several of candle's fused kernels (`candle_nn::LayerNorm`/`ops::layer_norm` on contiguous
 //! input, `ops::rms_norm`, `ops::softmax_last_dim`, `ops::sdpa`) have no backward pass and
-//! silently drop gradients, so everything here is composed from primitive tensor ops whose
-//! backward candle implements (`broadcast_*`, `mean_keepdim`, `sum_keepdim`, `sqr`, `sqrt`,
-//! `exp`, `matmul`, `gelu_erf`). The tests check the gradients numerically.
+//! silently drop gradients. So on the CPU in f32 layer norm and softmax are this crate's own
+//! fused ops with a closed-form backward ([`super::rowwise`]) and biases are added by
+//! [`super::bcast`]; elsewhere (CUDA, half precision) they are composed from primitive tensor
+//! ops whose backward candle implements (`broadcast_*`, `mean_keepdim`, `sum_keepdim`, `sqr`,
+//! `sqrt`, `exp`, `matmul`, `gelu_erf`). The tests check the gradients numerically.
 //!
 //! Parameter names follow PyTorch (`weight`, `bias`), so a `VarMap` saved as safetensors has
 //! the same keys as the equivalent `torch.nn` modules:
@@ -55,18 +57,32 @@ impl LayerNorm {
         Ok(Self { weight, bias, eps })
     }
 
+    /// CPU f32: one fused op ([`super::rowwise::layer_norm`]); otherwise
+    /// [`layer_norm_composed`].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dtype = x.dtype();
-        let x = to_compute(x)?;
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let y = xc
-            .broadcast_div(&(var + self.eps)?.sqrt()?)?
-            .to_dtype(dtype)?;
-        y.broadcast_mul(&cast_like(&self.weight, &y)?)?
-            .broadcast_add(&cast_like(&self.bias, &y)?)
+        if super::rowwise::is_supported(&[x, &self.weight, &self.bias]) {
+            return super::rowwise::layer_norm(x, &self.weight, &self.bias, self.eps);
+        }
+        layer_norm_composed(x, &self.weight, &self.bias, self.eps)
     }
+}
+
+/// Layer norm from candle's primitive ops (half precision computed in f32 and cast back): the
+/// path for CUDA and bf16/f16, and the reference of the fused CPU op's tests.
+pub(crate) fn layer_norm_composed(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+) -> Result<Tensor> {
+    let dtype = x.dtype();
+    let x = to_compute(x)?;
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let y = xc.broadcast_div(&(var + eps)?.sqrt()?)?.to_dtype(dtype)?;
+    let y = super::bcast::mul(&y, &cast_like(weight, &y)?)?;
+    super::bcast::add(&y, &cast_like(bias, &y)?)
 }
 
 impl Module for LayerNorm {
@@ -77,7 +93,16 @@ impl Module for LayerNorm {
 
 /// Softmax over the last dimension: subtract the (detached) row maximum, exponentiate,
 /// divide by the row sum. Half-precision inputs are computed in f32 and cast back.
+/// CPU f32: one fused op ([`super::rowwise::softmax_last_dim`]).
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if super::rowwise::is_supported(&[x]) {
+        return super::rowwise::softmax_last_dim(x);
+    }
+    softmax_composed(x)
+}
+
+/// Softmax from candle's primitive ops (the CUDA / half-precision path and the tests' reference).
+pub(crate) fn softmax_composed(x: &Tensor) -> Result<Tensor> {
     let dtype = x.dtype();
     let x = to_compute(x)?;
     let max = x.max_keepdim(D::Minus1)?.detach();
@@ -105,8 +130,12 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let bias = self.bias.as_ref().map(|b| cast_like(b, x)).transpose()?;
-        candle_nn::Linear::new(cast_like(&self.weight, x)?, bias).forward(x)
+        // The bias is added by `bcast::add`, whose backward sums over the tokens fast.
+        let y = candle_nn::Linear::new(cast_like(&self.weight, x)?, None).forward(x)?;
+        match &self.bias {
+            Some(b) => super::bcast::add(&y, &cast_like(b, &y)?),
+            None => Ok(y),
+        }
     }
 }
 

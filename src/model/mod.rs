@@ -2,6 +2,7 @@
 //! trajectory-guided sampler, the flow-matching action expert, losses, ablations, parameter
 //! accounting and checkpoints.
 pub mod batchnorm;
+pub mod bcast;
 pub mod bn_eval;
 pub mod checkpoint;
 pub mod config;
@@ -14,6 +15,7 @@ pub mod layers;
 pub mod loss;
 pub mod pool;
 pub mod resnet;
+pub mod rowwise;
 pub mod sampler;
 pub mod siglip_text;
 #[cfg(test)]
