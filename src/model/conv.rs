@@ -214,23 +214,27 @@ pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<Co
     Ok(Cow::Owned(out))
 }
 
-/// Writes the column matrix of one image `x` (`C×H×W`) into `col` (`K` rows of `N` columns, row
-/// `r` starting at `r·ld`): row `(c·kh + i)·kw + j`, column `oh·Wo + ow` holds
-/// `x[c, oh·s + i − p, ow·s + j − p]` (0 outside the image).
-fn im2col(g: &Geom, x: &[f32], col: &mut [f32], ld: usize) {
-    let (n, wo, s, p) = (g.n(), g.wo, g.stride, g.pad);
+/// Writes the column matrix of one image `x` (`C×H×W`) for the output rows `rows` into `col`
+/// (`K` rows of `rows.len()·Wo` columns, row `r` starting at `r·ld`): row `(c·kh + i)·kw + j`,
+/// column `(oh − rows.start)·Wo + ow` holds `x[c, oh·s + i − p, ow·s + j − p]` (0 outside the
+/// image).
+fn im2col(g: &Geom, x: &[f32], col: &mut [f32], ld: usize, rows: (usize, usize)) {
+    let (wo, s, p) = (g.wo, g.stride, g.pad);
+    let (r0, r1) = rows;
+    let nt = (r1 - r0) * wo;
     for c in 0..g.c {
         let xc = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
         for i in 0..g.kh {
             let (oh0, oh1) = g.valid_rows(i);
+            let (oh0, oh1) = (oh0.clamp(r0, r1), oh1.clamp(r0, r1));
             for j in 0..g.kw {
                 let (ow0, ow1) = g.valid_cols(j);
                 let r = (c * g.kh + i) * g.kw + j;
-                let row = &mut col[r * ld..r * ld + n];
-                row[..oh0 * wo].fill(0.0);
-                row[oh1 * wo..].fill(0.0);
+                let row = &mut col[r * ld..r * ld + nt];
+                row[..(oh0 - r0) * wo].fill(0.0);
+                row[(oh1.max(oh0) - r0) * wo..].fill(0.0);
                 for oh in oh0..oh1 {
-                    let dst = &mut row[oh * wo..(oh + 1) * wo];
+                    let dst = &mut row[(oh - r0) * wo..(oh - r0 + 1) * wo];
                     let ih = oh * s + i - p;
                     let src = &xc[ih * g.w..(ih + 1) * g.w];
                     dst[..ow0].fill(0.0);
@@ -250,6 +254,30 @@ fn im2col(g: &Geom, x: &[f32], col: &mut [f32], ld: usize) {
             }
         }
     }
+}
+
+/// Elements of a column-matrix tile that should stay in the L2 cache (512 KB of f32) while the
+/// gemm packs it.
+const TILE_ELEMS: usize = 128 * 1024;
+
+/// Output rows per column tile of one image: the column matrix of a large image (`K × N` floats,
+/// 7 MB for `layer1` at 224 px) is built and multiplied a few output rows at a time, so that
+/// im2col writes it into the cache and the gemm reads it from there. At least 256 columns per
+/// tile; one tile (all `Ho` rows) when that is nearly the whole image.
+fn tile_rows(g: &Geom) -> usize {
+    let cols = (TILE_ELEMS / g.k().max(1)).max(256);
+    let rows = cols.div_ceil(g.wo.max(1)).max(1);
+    if rows * 3 / 2 >= g.ho {
+        g.ho
+    } else {
+        rows
+    }
+}
+
+/// Tiles `(first row, end row)` of [`tile_rows`] rows covering `0..Ho`.
+fn row_tiles(g: &Geom) -> impl Iterator<Item = (usize, usize)> {
+    let (t, ho) = (tile_rows(g), g.ho);
+    (0..ho.div_ceil(t)).map(move |i| (i * t, ((i + 1) * t).min(ho)))
 }
 
 /// The adjoint of [`im2col`]: adds every entry of `col` (same layout) to the input pixel it was
@@ -353,8 +381,29 @@ impl<'a> Mat<'a> {
 
 /// `dst (m×n, row-major) = [dst +] lhs (m×k) · rhs (k×n)` with the `gemm` crate.
 fn gemm(dst: &mut [f32], accumulate: bool, lhs: Mat, rhs: Mat, par: Parallelism) -> Result<()> {
+    let n = rhs.cols;
+    if dst.len() != lhs.rows * n {
+        bail!(
+            "conv2d gemm: {}×{n} result into {} elements",
+            lhs.rows,
+            dst.len()
+        );
+    }
+    gemm_strided(dst, n, accumulate, lhs, rhs, par)
+}
+
+/// [`gemm`] into `m` rows of `dst` that start `dst_rs` elements apart.
+fn gemm_strided(
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: Mat,
+    rhs: Mat,
+    par: Parallelism,
+) -> Result<()> {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    if rhs.rows != k || dst.len() != m * n || !lhs.in_bounds() || !rhs.in_bounds() {
+    let dst_ok = m == 0 || n == 0 || (dst_rs >= n && (m - 1) * dst_rs + n <= dst.len());
+    if rhs.rows != k || !dst_ok || !lhs.in_bounds() || !rhs.in_bounds() {
         bail!(
             "conv2d gemm: bad operands {m}×{k} · {}×{n} into {} elements",
             rhs.rows,
@@ -366,7 +415,9 @@ fn gemm(dst: &mut [f32], accumulate: bool, lhs: Mat, rhs: Mat, par: Parallelism)
     }
     if k == 0 {
         if !accumulate {
-            dst.fill(0.0);
+            for r in 0..m {
+                dst[r * dst_rs..r * dst_rs + n].fill(0.0);
+            }
         }
         return Ok(());
     }
@@ -379,7 +430,7 @@ fn gemm(dst: &mut [f32], accumulate: bool, lhs: Mat, rhs: Mat, par: Parallelism)
             k,
             dst.as_mut_ptr(),
             1,
-            n as isize,
+            dst_rs as isize,
             accumulate,
             lhs.data.as_ptr(),
             lhs.col_stride as isize,
@@ -437,18 +488,40 @@ impl Plan {
 }
 
 /// Per-thread work buffers.
+#[derive(Default)]
 struct Scratch {
     col: Vec<f32>,
     tmp: Vec<f32>,
 }
 
-impl Scratch {
-    fn new((col, tmp): (usize, usize)) -> Self {
-        Self {
-            col: vec![0f32; col],
-            tmp: vec![0f32; tmp],
+thread_local! {
+    /// Each thread's [`Scratch`], kept between convolutions: every op would otherwise zero (and
+    /// page-fault in) megabytes of buffers that im2col and the gemm then overwrite.
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// Runs `f` with this thread's scratch buffers, at least `(col, tmp)` elements long (a fresh
+/// pair if they are in use further up this thread's stack).
+fn with_scratch<R>((col, tmp): (usize, usize), f: impl FnOnce(&mut Scratch) -> R) -> R {
+    let grow = |s: &mut Scratch| {
+        if s.col.len() < col {
+            s.col.resize(col, 0.0);
         }
-    }
+        if s.tmp.len() < tmp {
+            s.tmp.resize(tmp, 0.0);
+        }
+    };
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut s) => {
+            grow(&mut s);
+            f(&mut s)
+        }
+        Err(_) => {
+            let mut s = Scratch::default();
+            grow(&mut s);
+            f(&mut s)
+        }
+    })
 }
 
 /// Runs `f(first_image, out_group, scratch, parallelism)` for every group of `plan`, `out`
@@ -469,15 +542,24 @@ where
     let chunk = plan.group * img_len;
     let par = plan.gemm_parallelism();
     if plan.parallel {
-        out.par_chunks_mut(chunk).enumerate().try_for_each_init(
-            || Scratch::new(scratch),
-            |s, (i, o)| f(i * plan.group, o, s, par),
-        )
-    } else {
-        let mut s = Scratch::new(scratch);
-        out.chunks_mut(chunk)
+        out.par_chunks_mut(chunk)
             .enumerate()
-            .try_for_each(|(i, o)| f(i * plan.group, o, &mut s, par))
+            .try_for_each(|(i, o)| with_scratch(scratch, |s| f(i * plan.group, o, s, par)))
+    } else {
+        with_scratch(scratch, |s| {
+            out.chunks_mut(chunk)
+                .enumerate()
+                .try_for_each(|(i, o)| f(i * plan.group, o, s, par))
+        })
+    }
+}
+
+/// Column-matrix scratch elements for `plan`: a tile of one image, or a whole group.
+fn col_scratch(g: &Geom, plan: &Plan) -> usize {
+    if plan.group == 1 {
+        g.k() * tile_rows(g) * g.wo
+    } else {
+        g.k() * plan.group * g.n()
     }
 }
 
@@ -497,7 +579,10 @@ fn forward(g: &Geom, x: &[f32], w: &[f32]) -> Result<Vec<f32>> {
     let wm = Mat::rows(w, o, k);
     let plan = Plan::new(g.b, n);
     let cols = plan.group * n;
-    let scratch = (k * cols, if plan.group > 1 { o * cols } else { 0 });
+    let scratch = (
+        col_scratch(g, &plan),
+        if plan.group > 1 { o * cols } else { 0 },
+    );
     let mut y = vec![0f32; g.b * out_len];
     for_each_group(&plan, &mut y, out_len, scratch, |b0, yg, s, par| {
         let imgs = yg.len() / out_len;
@@ -505,13 +590,26 @@ fn forward(g: &Geom, x: &[f32], w: &[f32]) -> Result<Vec<f32>> {
         if imgs == 1 && g.pointwise() {
             return gemm(yg, false, wm, Mat::rows(xs, k, n), par);
         }
+        if imgs == 1 {
+            for (r0, r1) in row_tiles(g) {
+                let nt = (r1 - r0) * g.wo;
+                let col = &mut s.col[..k * nt];
+                im2col(g, xs, col, nt, (r0, r1));
+                let dst = &mut yg[r0 * g.wo..];
+                gemm_strided(dst, n, false, wm, Mat::rows(col, k, nt), par)?;
+            }
+            return Ok(());
+        }
         let ld = imgs * n;
         let col = &mut s.col[..k * ld];
         for t in 0..imgs {
-            im2col(g, &xs[t * in_len..(t + 1) * in_len], &mut col[t * n..], ld);
-        }
-        if imgs == 1 {
-            return gemm(yg, false, wm, Mat::rows(col, k, n), par);
+            im2col(
+                g,
+                &xs[t * in_len..(t + 1) * in_len],
+                &mut col[t * n..],
+                ld,
+                (0, g.ho),
+            );
         }
         let tmp = &mut s.tmp[..o * ld];
         gemm(tmp, false, wm, Mat::rows(col, k, ld), par)?;
@@ -758,9 +856,7 @@ impl CustomOp2 for Conv2dBwdWeight {
             1
         };
         let per_chunk = plan.groups.div_ceil(chunks).max(1);
-        let partial = |chunk: usize| -> Result<Vec<f32>> {
-            let mut dw = vec![0f32; o * k];
-            let mut s = Scratch::new((k * cols, if plan.group > 1 { o * cols } else { 0 }));
+        let partial_sum = |chunk: usize, dw: &mut [f32], s: &mut Scratch| -> Result<()> {
             let groups = chunk * per_chunk..((chunk + 1) * per_chunk).min(plan.groups);
             for (step, grp) in groups.enumerate() {
                 let b0 = grp * plan.group;
@@ -768,12 +864,30 @@ impl CustomOp2 for Conv2dBwdWeight {
                 let xs = &x[b0 * in_len..(b0 + imgs) * in_len];
                 let dys = &dy[b0 * out_len..(b0 + imgs) * out_len];
                 let ld = imgs * n;
+                if imgs == 1 && !g.pointwise() {
+                    // dW += dy[:, tile] · col(tile)ᵀ, one tile of output rows at a time.
+                    for (ti, (r0, r1)) in row_tiles(&g).enumerate() {
+                        let nt = (r1 - r0) * g.wo;
+                        let col = &mut s.col[..k * nt];
+                        im2col(&g, xs, col, nt, (r0, r1));
+                        let dyt = Mat {
+                            data: &dys[r0 * g.wo..],
+                            rows: o,
+                            cols: nt,
+                            row_stride: n,
+                            col_stride: 1,
+                        };
+                        gemm(dw, step > 0 || ti > 0, dyt, Mat::rows(col, k, nt).t(), par)?;
+                    }
+                    continue;
+                }
                 let colt = if imgs == 1 && g.pointwise() {
                     Mat::rows(xs, k, n).t()
                 } else {
                     let col = &mut s.col[..k * ld];
                     for t in 0..imgs {
-                        im2col(&g, &xs[t * in_len..(t + 1) * in_len], &mut col[t * n..], ld);
+                        let x1 = &xs[t * in_len..(t + 1) * in_len];
+                        im2col(&g, x1, &mut col[t * n..], ld, (0, g.ho));
                     }
                     Mat::rows(col, k, ld).t()
                 };
@@ -784,8 +898,17 @@ impl CustomOp2 for Conv2dBwdWeight {
                     gather_group(dys, o, n, imgs, tmp);
                     Mat::rows(tmp, o, ld)
                 };
-                gemm(&mut dw, step > 0, dyg, colt, par)?;
+                gemm(dw, step > 0, dyg, colt, par)?;
             }
+            Ok(())
+        };
+        let partial = |chunk: usize| -> Result<Vec<f32>> {
+            let mut dw = vec![0f32; o * k];
+            let sizes = (
+                col_scratch(&g, &plan),
+                if plan.group > 1 { o * cols } else { 0 },
+            );
+            with_scratch(sizes, |s| partial_sum(chunk, &mut dw, s))?;
             Ok(dw)
         };
         let mut parts = (0..chunks)
@@ -911,6 +1034,19 @@ mod tests {
             assert!(e < 1e-4, "{tag}: dx rel err {e} (candle)");
             let e = rel_err(&dw1, &dw0);
             assert!(e < 1e-4, "{tag}: dw rel err {e} (candle)");
+        }
+    }
+
+    #[test]
+    fn large_images_are_convolved_in_row_tiles() {
+        // (batch, c_in, c_out, h, w, k, stride, padding): K = 9 puts ~14.5k columns in a tile.
+        for (b, c, o, h, w, k, s, p) in [(2, 1, 2, 360, 64, 3, 1, 1), (1, 1, 3, 400, 256, 3, 2, 1)]
+        {
+            let g = Geom::new((b, c, h, w), (o, c, k, k), s, p).unwrap();
+            let tiles: Vec<_> = row_tiles(&g).collect();
+            assert!(tiles.len() >= 2, "{tiles:?}");
+            assert_eq!((tiles[0].0, tiles.last().unwrap().1), (0, g.ho));
+            check(&randn(&[b, c, h, w]), &randn(&[o, c, k, k]), s, p);
         }
     }
 
