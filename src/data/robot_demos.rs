@@ -43,17 +43,31 @@ pub struct CompressedFrame {
 /// (deflate 1). Pure, so frames can be compressed in parallel; [`RobotDemosWriter::write_frame`]
 /// stores the result.
 pub fn compress_frame(img: &image::RgbImage) -> CompressedFrame {
-    use std::io::Write as _;
+    thread_local! {
+        /// Each thread's compressor, reset between frames: a fresh one allocates and clears
+        /// its window and hash tables (about 300 KB) for every 150 KB frame.
+        static ZLIB: std::cell::RefCell<flate2::Compress> =
+            std::cell::RefCell::new(flate2::Compress::new(flate2::Compression::new(DEFLATE_LEVEL), true));
+    }
     let raw = img.as_raw();
-    let mut z = flate2::write::ZlibEncoder::new(
-        Vec::with_capacity(raw.len() / 2),
-        flate2::Compression::new(DEFLATE_LEVEL),
-    );
-    z.write_all(raw)
-        .expect("compressing into memory cannot fail");
+    let mut zlib = Vec::with_capacity(raw.len() / 2 + 64);
+    ZLIB.with(|z| {
+        let mut z = z.borrow_mut();
+        z.reset();
+        loop {
+            let before = z.total_in() as usize;
+            let status = z
+                .compress_vec(&raw[before..], &mut zlib, flate2::FlushCompress::Finish)
+                .expect("compressing into memory cannot fail");
+            if status == flate2::Status::StreamEnd {
+                break;
+            }
+            zlib.reserve(zlib.capacity().max(4096));
+        }
+    });
     CompressedFrame {
         dims: img.dimensions(),
-        zlib: z.finish().expect("compressing into memory cannot fail"),
+        zlib,
     }
 }
 
@@ -364,5 +378,38 @@ impl RobotDemosWriter {
         put_attr(&data, ctx, "total", &(self.total as i64))?;
         drop(data);
         self.h5.commit()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Read as _;
+
+    fn inflate(z: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        flate2::read::ZlibDecoder::new(z)
+            .read_to_end(&mut out)
+            .expect("a valid zlib stream");
+        out
+    }
+
+    #[test]
+    fn frames_compressed_one_after_another_on_a_thread_each_inflate_to_their_pixels() {
+        // A smooth frame, a noisy one (incompressible: the output outgrows its first capacity)
+        // and the smooth one again: the reused compressor must start each stream afresh.
+        let smooth = image::RgbImage::from_fn(64, 64, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        let noisy = image::RgbImage::from_fn(64, 64, |_, _| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            image::Rgb([s as u8, (s >> 8) as u8, (s >> 16) as u8])
+        });
+        for img in [&smooth, &noisy, &smooth] {
+            let f = compress_frame(img);
+            assert_eq!(f.dims, (64, 64));
+            assert_eq!(inflate(&f.zlib), img.as_raw().as_slice());
+        }
     }
 }
