@@ -12,6 +12,7 @@
 //! | [`train`] | fram-train: config, optimiser, loop |
 //! | [`sim`] | fram-eval: LIBERO simulator bridge, evaluation, replay |
 //! | [`viz`] | pictures of labels and predictions |
+//! | [`util`] | atomic file replacement and the temporaries of killed runs |
 pub mod data;
 pub mod geometry;
 pub mod label;
@@ -20,4 +21,5 @@ pub mod policy;
 pub mod robot;
 pub mod sim;
 pub mod train;
+pub mod util;
 pub mod viz;

@@ -101,6 +101,36 @@ fn labels_the_fixture_with_previews_and_inspect() {
 }
 
 #[test]
+fn the_temporary_of_a_killed_run_is_removed_and_reported() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("labels");
+    std::fs::create_dir_all(&out).expect("out dir");
+    // What `kill -9` during an earlier run leaves: the output's temporary, named with the pid
+    // of a process that no longer exists (above the kernel's pid_max), and one of a live
+    // process (pid 1), which must be left alone.
+    let name = "libero_spatial_task0_demo.labels.hdf5";
+    let stale = out.join(format!("{name}.tmp-4194321"));
+    let live = out.join(format!("{name}.tmp-1"));
+    for p in [&stale, &live] {
+        std::fs::write(p, vec![0u8; 4096]).expect("temporary");
+    }
+    let (ok, text) = run(bin()
+        .arg("libero")
+        .arg(fixture())
+        .arg("--out")
+        .arg(&out)
+        .args(["--preview", "0"]));
+    assert!(ok, "{text}");
+    assert!(!stale.exists(), "{text}");
+    assert!(live.exists());
+    assert!(
+        text.contains(&format!("removed {}, left by a killed run", stale.display())),
+        "{text}"
+    );
+    assert!(out.join(name).exists());
+}
+
+#[test]
 fn a_truncated_file_fails_alone_and_leaves_no_output() {
     let tmp = tempfile::tempdir().expect("tmp");
     let inputs = tmp.path().join("in");

@@ -209,6 +209,12 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
                 for p in &s.previews {
                     say(&bar, format!("      preview {}", p.display()));
                 }
+                for p in &s.removed_temporaries {
+                    say(
+                        &bar,
+                        format!("      removed {}, left by a killed run", p.display()),
+                    );
+                }
             }
             Err(e) => {
                 failed += 1;
@@ -299,6 +305,12 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
                 }
                 for p in &s.previews {
                     say(&bar, format!("      preview {}", p.display()));
+                }
+                for p in &s.removed_temporaries {
+                    say(
+                        &bar,
+                        format!("      removed {}, left by a killed run", p.display()),
+                    );
                 }
             }
             Err(e) => {

@@ -211,36 +211,21 @@ fn state_width(ctx: &Ctx, gpath: &str, t: usize, len: usize) -> Result<usize, Da
     Ok(len / t)
 }
 
-/// Makes a closed temporary file final: fsync it, rename it onto `final_path`, fsync the directory.
+/// Makes a closed temporary file final ([`crate::util::fs::commit`]), errors naming the file.
 pub(crate) fn commit_file(ctx: &Ctx, tmp_path: &Path, final_path: &Path) -> Result<(), DataError> {
-    let tmp = tmp_path.display().to_string();
-    std::fs::File::open(tmp_path)
-        .and_then(|f| f.sync_all())
-        .map_err(|e| ctx.io(format!("fsync {tmp}"), e))?;
-    std::fs::rename(tmp_path, final_path)
-        .map_err(|e| ctx.io(format!("rename {tmp} onto it"), e))?;
-    let dir = match final_path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    match std::fs::File::open(&dir).and_then(|d| d.sync_all()) {
-        Ok(()) => Ok(()),
-        // Some file systems cannot fsync a directory; the rename itself has happened.
-        Err(e)
-            if matches!(
-                e.kind(),
-                std::io::ErrorKind::InvalidInput | std::io::ErrorKind::Unsupported
-            ) =>
-        {
-            Ok(())
-        }
-        Err(e) => Err(ctx.io(format!("fsync directory {}", dir.display()), e)),
-    }
+    crate::util::fs::commit(tmp_path, final_path).map_err(|e| {
+        ctx.io(
+            format!("commit {} onto it (fsync, rename)", tmp_path.display()),
+            e,
+        )
+    })
 }
 
 /// An HDF5 file built under `<final>.tmp-<pid>` beside its final path and renamed into place by
-/// [`TempH5File::commit`]; dropped uncommitted, it is closed and deleted. The writers of label,
-/// LIBERO and robot demo files are built on it.
+/// [`TempH5File::commit`]; dropped uncommitted, it is closed and deleted. Creating it first
+/// removes the temporaries of the same final path that a killed run left
+/// ([`crate::util::fs::remove_stale_temporaries`]; see [`TempH5File::removed_temporaries`]).
+/// The writers of label, LIBERO and robot demo files are built on it.
 #[derive(Debug)]
 pub(crate) struct TempH5File {
     final_path: PathBuf,
@@ -248,22 +233,20 @@ pub(crate) struct TempH5File {
     ctx: Ctx,
     file: Option<hdf5::File>,
     committed: bool,
+    removed: Vec<PathBuf>,
 }
 
 impl TempH5File {
     /// Creates the temporary file (closing it closes every object still open in it).
     pub(crate) fn create(final_path: &Path) -> Result<Self, DataError> {
         let ctx = Ctx::new(final_path);
-        let file_name = final_path
-            .file_name()
-            .ok_or_else(|| ctx.invalid("/", "the path has no file name"))?;
-        let dir = match final_path.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        let mut tmp_name = file_name.to_os_string();
-        tmp_name.push(format!(".tmp-{}", std::process::id()));
-        let tmp_path = dir.join(tmp_name);
+        if final_path.file_name().is_none() {
+            return Err(ctx.invalid("/", "the path has no file name"));
+        }
+        let removed = crate::util::fs::remove_stale_temporaries(final_path)
+            .map_err(|e| ctx.io("remove the temporaries a killed run left beside it", e))?;
+        let tmp_path = crate::util::fs::temp_path(final_path)
+            .map_err(|e| ctx.io("name its temporary file", e))?;
         let file = hdf5::File::with_options()
             .with_fapl(|p| p.fclose_degree(hdf5::file::FileCloseDegree::Strong))
             .create(&tmp_path)
@@ -279,7 +262,13 @@ impl TempH5File {
             ctx,
             file: Some(file),
             committed: false,
+            removed,
         })
+    }
+
+    /// The temporaries of killed runs that [`TempH5File::create`] removed.
+    pub(crate) fn removed_temporaries(&self) -> &[PathBuf] {
+        &self.removed
     }
 
     /// Errors name the final path.
@@ -486,6 +475,11 @@ impl LabelWriter {
             &demo.interval_end,
         )?;
         Ok(())
+    }
+
+    /// Temporaries of this output left by killed runs, removed when the writer was created.
+    pub fn removed_temporaries(&self) -> &[PathBuf] {
+        self.h5.removed_temporaries()
     }
 
     /// Closes the file, fsyncs it, renames it onto the final path (replacing an existing file)

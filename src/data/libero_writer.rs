@@ -274,6 +274,11 @@ impl LiberoWriter {
         Ok(())
     }
 
+    /// Temporaries of this output left by killed runs, removed when the writer was created.
+    pub fn removed_temporaries(&self) -> &[PathBuf] {
+        self.h5.removed_temporaries()
+    }
+
     /// Writes `num_demos`/`total`, closes and renames the file into place.
     pub fn finish(self) -> Result<PathBuf, DataError> {
         let ctx = self.h5.ctx();

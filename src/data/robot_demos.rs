@@ -352,6 +352,11 @@ impl RobotDemosWriter {
         )
     }
 
+    /// Temporaries of this output left by killed runs, removed when the writer was created.
+    pub fn removed_temporaries(&self) -> &[PathBuf] {
+        self.h5.removed_temporaries()
+    }
+
     /// Writes `num_demos`/`total`, closes and renames the file into place. Refuses a file with an
     /// image frame never written.
     pub fn finish(mut self) -> Result<PathBuf, DataError> {

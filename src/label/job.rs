@@ -91,6 +91,8 @@ pub struct FileSummary {
     /// Fraction of valid label points per view.
     pub valid_fraction: Vec<f64>,
     pub previews: Vec<PathBuf>,
+    /// Temporaries of this output that killed runs had left, removed.
+    pub removed_temporaries: Vec<PathBuf>,
 }
 
 /// Expand files and directories (recursively) into the sorted list of demo files to label:
@@ -309,6 +311,7 @@ pub fn label_file(
     }
     // Previews are rendered before the rename, so a failing preview leaves no label file either.
     let previews = preview::write_previews(&src, &labelled, &header, out_dir, s.previews)?;
+    let removed_temporaries = w.removed_temporaries().to_vec();
     let output = w.finish()?;
 
     let frames = labelled.iter().map(|d| d.frames).sum();
@@ -328,5 +331,6 @@ pub fn label_file(
         frames,
         valid_fraction,
         previews,
+        removed_temporaries,
     })
 }

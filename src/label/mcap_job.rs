@@ -130,6 +130,8 @@ pub struct McapSummary {
     /// Fraction of valid label points per view (arm order).
     pub valid_fraction: Vec<f64>,
     pub previews: Vec<PathBuf>,
+    /// Temporaries of the two outputs that killed runs had left, removed.
+    pub removed_temporaries: Vec<PathBuf>,
 }
 
 /// Stage of the job, for progress bars: (stage, done, total).
@@ -793,17 +795,19 @@ pub fn label_recording(
         n_images,
         progress,
     )?;
+    let mut removed_temporaries = w.removed_temporaries().to_vec();
     let demos_path = w.finish()?;
 
     // The label file; if it cannot be written, the demo file goes too (it is useless alone).
     let labels = write_labels(&demos_path, &labels_path, &built, &views, s);
-    let (labels_path, previews) = match labels {
+    let (labels_path, previews, removed) = match labels {
         Ok(x) => x,
         Err(e) => {
             let _ = std::fs::remove_file(&demos_path);
             return Err(e);
         }
     };
+    removed_temporaries.extend(removed);
     let frames_total = built.iter().map(|b| b.labels.frames).sum();
     let valid_fraction = (0..views.len())
         .map(|v| {
@@ -826,6 +830,7 @@ pub fn label_recording(
         truncated,
         valid_fraction,
         previews,
+        removed_temporaries,
     })
 }
 
@@ -835,7 +840,7 @@ fn write_labels(
     built: &[Built],
     views: &[String],
     s: &McapSettings,
-) -> Result<(PathBuf, Vec<PathBuf>), McapJobError> {
+) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathBuf>), McapJobError> {
     let (bytes, mtime) = source_stats(demos_path)?;
     let hashes: Vec<u64> = built
         .iter()
@@ -870,7 +875,8 @@ fn write_labels(
     let src = LiberoFile::open(demos_path)?;
     let labelled: Vec<DemoLabels> = built.iter().map(|b| b.labels.clone()).collect();
     let previews = preview::write_previews(&src, &labelled, &header, out_dir, s.previews)?;
-    Ok((lw.finish()?, previews))
+    let removed = lw.removed_temporaries().to_vec();
+    Ok((lw.finish()?, previews, removed))
 }
 
 /// Images decoded per parallel batch in pass 2.

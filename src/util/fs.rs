@@ -1,0 +1,157 @@
+//! Atomic file replacement and the temporaries it leaves behind when a process is killed.
+//!
+//! This module owns the naming of temporary files (`<final name>.tmp-<pid>`, beside the final
+//! path, so that the rename stays on one file system), [`commit`] (fsync the temporary, rename it
+//! onto the final path, fsync the directory) and [`remove_stale_temporaries`]: a run killed
+//! with `kill -9` or by the OOM killer cannot delete its temporary, so the next writer of the
+//! same final path removes the temporaries whose process no longer exists and reports them.
+//! Temporaries of a process that is still running are left alone (a concurrent writer).
+use std::ffi::OsString;
+use std::io;
+use std::path::{Path, PathBuf};
+
+/// The directory of `path` (`.` for a bare file name).
+fn dir_of(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// `<final name>.tmp-<pid>` beside `final_path`, for this process.
+pub fn temp_path(final_path: &Path) -> io::Result<PathBuf> {
+    let name = final_path.file_name().ok_or_else(|| {
+        io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!("{} has no file name", final_path.display()),
+        )
+    })?;
+    let mut tmp: OsString = name.to_os_string();
+    tmp.push(format!(".tmp-{}", std::process::id()));
+    Ok(dir_of(final_path).join(tmp))
+}
+
+/// The pid of a temporary of `final_name` named `entry` (`<final_name>.tmp-<pid>`).
+fn temp_pid(final_name: &str, entry: &str) -> Option<u32> {
+    entry
+        .strip_prefix(final_name)?
+        .strip_prefix(".tmp-")?
+        .parse()
+        .ok()
+}
+
+/// Whether process `pid` exists (Linux: `/proc/<pid>`; elsewhere every process is assumed
+/// alive, so nothing is removed).
+fn process_exists(pid: u32) -> bool {
+    if cfg!(target_os = "linux") {
+        Path::new("/proc").join(pid.to_string()).exists()
+    } else {
+        true
+    }
+}
+
+/// Removes the temporaries `<final name>.tmp-<pid>` beside `final_path` whose process no longer
+/// exists (left by a killed run) and returns their paths. A missing directory is no error.
+pub fn remove_stale_temporaries(final_path: &Path) -> io::Result<Vec<PathBuf>> {
+    let Some(name) = final_path.file_name().and_then(|n| n.to_str()) else {
+        return Ok(Vec::new());
+    };
+    let dir = dir_of(final_path);
+    let entries = match std::fs::read_dir(&dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e),
+    };
+    let me = std::process::id();
+    let mut removed = Vec::new();
+    for entry in entries {
+        let entry = entry?;
+        let file_name = entry.file_name();
+        let Some(pid) = file_name.to_str().and_then(|e| temp_pid(name, e)) else {
+            continue;
+        };
+        if pid == me || process_exists(pid) {
+            continue;
+        }
+        let path = entry.path();
+        match std::fs::remove_file(&path) {
+            Ok(()) => removed.push(path),
+            Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+    }
+    removed.sort();
+    Ok(removed)
+}
+
+/// Makes a closed temporary file final: fsync it, rename it onto `final_path` (replacing it),
+/// fsync the directory (skipped where the file system cannot fsync a directory).
+pub fn commit(tmp_path: &Path, final_path: &Path) -> io::Result<()> {
+    std::fs::File::open(tmp_path)?.sync_all()?;
+    std::fs::rename(tmp_path, final_path)?;
+    match std::fs::File::open(dir_of(final_path)).and_then(|d| d.sync_all()) {
+        Err(e)
+            if !matches!(
+                e.kind(),
+                io::ErrorKind::InvalidInput | io::ErrorKind::Unsupported
+            ) =>
+        {
+            Err(e)
+        }
+        _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A pid no process has: above the kernel's pid_max (at most 2^22).
+    const DEAD: u32 = 4_194_304 + 17;
+
+    #[test]
+    fn temporaries_of_dead_processes_are_removed_and_others_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("demo.hdf5");
+        let names = [
+            format!("demo.hdf5.tmp-{DEAD}"), // killed run: removed
+            format!("demo.hdf5.tmp-{}", std::process::id()), // this process: kept
+            "demo.hdf5.tmp-1".to_string(),   // init, alive: kept
+            format!("other.hdf5.tmp-{DEAD}"), // another output: kept
+            format!("demo.hdf5.tmp-{DEAD}x"), // not a pid: kept
+            "demo.hdf5".to_string(),         // the output itself: kept
+        ];
+        for n in &names {
+            std::fs::write(dir.path().join(n), b"x").unwrap();
+        }
+        let removed = remove_stale_temporaries(&out).unwrap();
+        if cfg!(target_os = "linux") {
+            assert_eq!(removed, [dir.path().join(&names[0])]);
+        } else {
+            assert!(removed.is_empty());
+        }
+        for n in &names[1..] {
+            assert!(dir.path().join(n).exists(), "{n} was removed");
+        }
+        assert!(remove_stale_temporaries(&dir.path().join("none/x.hdf5"))
+            .unwrap()
+            .is_empty());
+    }
+
+    #[test]
+    fn commit_replaces_the_final_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("x.json");
+        std::fs::write(&out, b"old").unwrap();
+        let tmp = temp_path(&out).unwrap();
+        assert_eq!(tmp.parent(), Some(dir.path()));
+        std::fs::write(&tmp, b"new").unwrap();
+        commit(&tmp, &out).unwrap();
+        assert_eq!(std::fs::read(&out).unwrap(), b"new");
+        assert!(!tmp.exists());
+        assert!(
+            commit(&tmp, &out).is_err(),
+            "a missing temporary is an error"
+        );
+    }
+}
