@@ -124,7 +124,10 @@ fn the_temporary_of_a_killed_run_is_removed_and_reported() {
     assert!(!stale.exists(), "{text}");
     assert!(live.exists());
     assert!(
-        text.contains(&format!("removed {}, left by a killed run", stale.display())),
+        text.contains(&format!(
+            "removed {}, left by a killed run",
+            stale.display()
+        )),
         "{text}"
     );
     assert!(out.join(name).exists());
