@@ -148,8 +148,22 @@ fn resume_continues_exactly() {
     assert!(ok, "{t}");
     let (ok, t) = train(&cfg, &two, &["--steps", "3"]);
     assert!(ok, "{t}");
+    // What a run killed while checkpointing leaves (its pid, above pid_max, no longer exists):
+    // a half-written checkpoint directory and a half-made link. The resumed run removes both
+    // and says so.
+    let ckpts = two.join("checkpoints");
+    let half = ckpts.join(".tmp-step_00000005-4194321");
+    std::fs::create_dir_all(&half).expect("mkdir");
+    std::fs::write(half.join("train.safetensors"), b"partial").expect("w");
+    let link = ckpts.join(".last.tmp-4194321");
+    std::os::unix::fs::symlink("step_00000005", &link).expect("symlink");
     let (ok, t) = train(&cfg, &two, &["--steps", "6", "--resume"]);
     assert!(ok, "{t}");
+    assert!(!half.exists() && link.symlink_metadata().is_err(), "{t}");
+    for p in [&half, &link] {
+        let line = format!("removed {}, left by a killed run", p.display());
+        assert!(t.contains(&line), "{line}\n{t}");
+    }
     let strip = |v: Vec<serde_json::Value>| -> Vec<serde_json::Value> {
         v.into_iter()
             .map(|mut l| {

@@ -230,6 +230,9 @@ fn train(a: TrainArgs) -> Result<ExitCode> {
     if let Some(c) = &s.last_checkpoint {
         println!("checkpoint {}", c.display());
     }
+    for p in &s.removed_temporaries {
+        println!("removed {}, left by a killed run", p.display());
+    }
     println!("run {}", run_dir.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -142,26 +142,12 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     }
 }
 
-fn tmp_of(p: &Path) -> PathBuf {
-    PathBuf::from(format!("{}.tmp-{}", p.display(), std::process::id()))
+fn tmp_of(p: &Path) -> Result<PathBuf, CheckpointError> {
+    crate::util::fs::temp_path(p).map_err(io(p))
 }
 
 fn sync_and_rename(tmp: &Path, dst: &Path) -> Result<(), CheckpointError> {
-    std::fs::File::open(tmp)
-        .and_then(|f| f.sync_all())
-        .map_err(io(tmp))?;
-    std::fs::rename(tmp, dst).map_err(io(dst))?;
-    if let Some(dir) = dst.parent() {
-        // Make the rename durable; not all filesystems allow syncing a directory.
-        if let Ok(d) = std::fs::File::open(if dir.as_os_str().is_empty() {
-            Path::new(".")
-        } else {
-            dir
-        }) {
-            let _ = d.sync_all();
-        }
-    }
-    Ok(())
+    crate::util::fs::commit(tmp, dst).map_err(io(dst))
 }
 
 /// Write `varmap` and `meta` as a checkpoint named `name` (see [`paths`]). The weights are renamed
@@ -173,7 +159,7 @@ pub fn save(varmap: &VarMap, meta: &CheckpointMeta, name: &Path) -> Result<(), C
             std::fs::create_dir_all(dir).map_err(io(dir))?;
         }
     }
-    let tw = tmp_of(&weights);
+    let tw = tmp_of(&weights)?;
     let r = varmap.save(&tw).map_err(|source| CheckpointError::Candle {
         path: tw.display().to_string(),
         source,
@@ -182,7 +168,7 @@ pub fn save(varmap: &VarMap, meta: &CheckpointMeta, name: &Path) -> Result<(), C
         let _ = std::fs::remove_file(&tw);
         return Err(e);
     }
-    let tj = tmp_of(&json);
+    let tj = tmp_of(&json)?;
     let text = serde_json::to_string_pretty(meta).map_err(|e| CheckpointError::Json {
         path: json.display().to_string(),
         reason: e.to_string(),
@@ -256,7 +242,7 @@ pub fn embed_text_weights(
     std::fs::create_dir_all(&dir).map_err(io(&dir))?;
     for (f, file) in files.iter().zip(super::hub::TEXT_ENCODER_FILES) {
         let dst = dir.join(file);
-        let tmp = tmp_of(&dst);
+        let tmp = tmp_of(&dst)?;
         std::fs::copy(f, &tmp).map_err(io(&tmp))?;
         sync_and_rename(&tmp, &dst)?;
     }

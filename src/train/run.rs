@@ -90,6 +90,8 @@ pub struct RunSummary {
     pub last_checkpoint: Option<PathBuf>,
     pub first_loss: Option<f64>,
     pub last_loss: Option<f64>,
+    /// Half-written checkpoints and links that killed runs had left in `checkpoints/`, removed.
+    pub removed_temporaries: Vec<PathBuf>,
 }
 
 /// `train.json` of a checkpoint.
@@ -219,6 +221,16 @@ fn sync_file(path: &Path) -> Result<(), TrainError> {
     std::fs::File::open(path)
         .and_then(|f| f.sync_all())
         .map_err(io(path))
+}
+
+/// The pid in the name of a temporary that [`save_checkpoint`] or [`flip_link`] makes in
+/// `checkpoints/`: `.tmp-<step name>-<pid>` (a checkpoint being written) or `.<link>.tmp-<pid>`.
+fn checkpoint_temp_pid(name: &str) -> Option<u32> {
+    if let Some(rest) = name.strip_prefix(".tmp-") {
+        return rest.rsplit_once('-')?.1.parse().ok();
+    }
+    let rest = name.strip_prefix('.')?;
+    rest.split_once(".tmp-")?.1.parse().ok()
 }
 
 /// Point symlink `link` at `target` (a sibling name) atomically.
@@ -402,6 +414,9 @@ pub fn run(
         )));
     }
     std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+    let ckpt_dir = run_dir.join("checkpoints");
+    let removed_temporaries =
+        crate::util::fs::remove_stale_in(&ckpt_dir, checkpoint_temp_pid).map_err(io(&ckpt_dir))?;
     let m = &cfg.model;
     let tc = &cfg.train;
     let dev = &opts.device;
@@ -502,6 +517,7 @@ pub fn run(
         last_checkpoint: None,
         first_loss: None,
         last_loss: None,
+        removed_temporaries,
     };
     let (mut t_data, mut t_fwd, mut t_bwd, mut t_opt) = (0f64, 0f64, 0f64, 0f64);
     let mut window_start = Instant::now();
@@ -739,4 +755,25 @@ fn validate(
         crate::train::config::BestMetric::Total => sums[0] / n,
     };
     Ok((picked, line))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::checkpoint_temp_pid;
+
+    #[test]
+    fn checkpoint_temporaries_are_recognised_by_name() {
+        assert_eq!(checkpoint_temp_pid(".tmp-step_00000040-1234"), Some(1234));
+        assert_eq!(checkpoint_temp_pid(".last.tmp-77"), Some(77));
+        assert_eq!(checkpoint_temp_pid(".best.tmp-9"), Some(9));
+        for name in [
+            "step_00000040",
+            "last",
+            ".tmp-step_00000040",
+            ".last.tmp-",
+            "best",
+        ] {
+            assert_eq!(checkpoint_temp_pid(name), None, "{name}");
+        }
+    }
 }

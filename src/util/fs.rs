@@ -56,8 +56,17 @@ pub fn remove_stale_temporaries(final_path: &Path) -> io::Result<Vec<PathBuf>> {
     let Some(name) = final_path.file_name().and_then(|n| n.to_str()) else {
         return Ok(Vec::new());
     };
-    let dir = dir_of(final_path);
-    let entries = match std::fs::read_dir(&dir) {
+    remove_stale_in(&dir_of(final_path), |entry| temp_pid(name, entry))
+}
+
+/// Removes the entries of `dir` (files, or directories with everything in them) that `pid_of`
+/// names as the temporary of a process, when that process no longer exists; returns their
+/// paths, sorted. A missing directory is no error.
+pub fn remove_stale_in(
+    dir: &Path,
+    pid_of: impl Fn(&str) -> Option<u32>,
+) -> io::Result<Vec<PathBuf>> {
+    let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(e),
@@ -67,14 +76,21 @@ pub fn remove_stale_temporaries(final_path: &Path) -> io::Result<Vec<PathBuf>> {
     for entry in entries {
         let entry = entry?;
         let file_name = entry.file_name();
-        let Some(pid) = file_name.to_str().and_then(|e| temp_pid(name, e)) else {
+        let Some(pid) = file_name.to_str().and_then(&pid_of) else {
             continue;
         };
         if pid == me || process_exists(pid) {
             continue;
         }
         let path = entry.path();
-        match std::fs::remove_file(&path) {
+        // A symlink (a half-made `last` link) is removed as a file, never followed.
+        let is_dir = entry.file_type().map(|t| t.is_dir()).unwrap_or(false);
+        let r = if is_dir {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        match r {
             Ok(()) => removed.push(path),
             Err(e) if e.kind() == io::ErrorKind::NotFound => {}
             Err(e) => return Err(e),
@@ -136,6 +152,23 @@ mod tests {
         assert!(remove_stale_temporaries(&dir.path().join("none/x.hdf5"))
             .unwrap()
             .is_empty());
+    }
+
+    #[test]
+    fn stale_temporary_directories_go_with_their_contents() {
+        let dir = tempfile::tempdir().unwrap();
+        let stale = dir.path().join(format!(".tmp-step_1-{DEAD}"));
+        std::fs::create_dir_all(stale.join("inner")).unwrap();
+        std::fs::write(stale.join("inner/w.safetensors"), b"x").unwrap();
+        let keep = dir.path().join(".tmp-step_2-1");
+        std::fs::create_dir_all(&keep).unwrap();
+        let pid_of = |n: &str| n.rsplit_once('-').and_then(|(_, p)| p.parse().ok());
+        let removed = remove_stale_in(dir.path(), pid_of).unwrap();
+        if cfg!(target_os = "linux") {
+            assert_eq!(removed, std::slice::from_ref(&stale));
+            assert!(!stale.exists());
+        }
+        assert!(keep.exists());
     }
 
     #[test]
