@@ -29,7 +29,6 @@ pub fn add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
     if !supported(x, b) {
         return x.broadcast_add(b);
     }
-    Runs::new(x.dims(), b.dims())?;
     x.apply_op2(b, BcastBinary { mul: false })
 }
 
@@ -38,7 +37,6 @@ pub fn mul(x: &Tensor, b: &Tensor) -> Result<Tensor> {
     if !supported(x, b) {
         return x.broadcast_mul(b);
     }
-    Runs::new(x.dims(), b.dims())?;
     x.apply_op2(b, BcastBinary { mul: true })
 }
 
@@ -48,7 +46,6 @@ pub fn expand<S: Into<Shape>>(b: &Tensor, shape: S) -> Result<Tensor> {
     if !(b.device().is_cpu() && b.dtype() == DType::F32) {
         return b.broadcast_as(shape)?.contiguous();
     }
-    Runs::new(shape.dims(), b.dims())?;
     b.apply_op1(Expand { shape })
 }
 
@@ -401,19 +398,8 @@ impl CustomOp1 for Expand {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_util::{assert_close as close, grads_of, randn};
     use candle_core::{Device, Var};
-
-    fn close(a: &Tensor, b: &Tensor, tol: f32) {
-        assert_eq!(a.dims(), b.dims());
-        let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
-            assert!(
-                (x - y).abs() <= tol * (1.0 + y.abs()),
-                "element {i}: {x} vs {y}"
-            );
-        }
-    }
 
     const SHAPES: &[(&[usize], &[usize])] = &[
         (&[3, 5, 7], &[7]),
@@ -431,25 +417,19 @@ mod tests {
 
     #[test]
     fn add_and_mul_match_candle_in_values_and_gradients() {
-        let dev = Device::Cpu;
         for &(xs, bs) in SHAPES {
             for mul in [false, true] {
-                let x = Var::from_tensor(&Tensor::randn(0f32, 1., xs, &dev).unwrap()).unwrap();
-                let b = Var::from_tensor(&Tensor::randn(0f32, 1., bs, &dev).unwrap()).unwrap();
-                let r = Tensor::randn(0f32, 1., xs, &dev).unwrap();
+                let x = Var::from_tensor(&randn(xs)).unwrap();
+                let b = Var::from_tensor(&randn(bs)).unwrap();
+                let r = randn(xs);
                 let (ours, theirs) = if mul {
                     (mul_(&x, &b), x.broadcast_mul(&b).unwrap())
                 } else {
                     (add(&x, &b).unwrap(), x.broadcast_add(&b).unwrap())
                 };
                 close(&ours, &theirs, 1e-6);
-                let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-                let g2 = (theirs * &r)
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .backward()
-                    .unwrap();
+                let g1 = grads_of(ours, &r);
+                let g2 = grads_of(theirs, &r);
                 for v in [&x, &b] {
                     close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-5);
                 }
@@ -463,35 +443,25 @@ mod tests {
 
     #[test]
     fn expand_matches_broadcast_as_in_values_and_gradients() {
-        let dev = Device::Cpu;
         for &(xs, bs) in SHAPES {
-            let b = Var::from_tensor(&Tensor::randn(0f32, 1., bs, &dev).unwrap()).unwrap();
-            let r = Tensor::randn(0f32, 1., xs, &dev).unwrap();
+            let b = Var::from_tensor(&randn(bs)).unwrap();
+            let r = randn(xs);
             let ours = expand(&b, xs).unwrap();
             let theirs = b.broadcast_as(xs).unwrap();
             close(&ours, &theirs, 0.0);
-            let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &r)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = grads_of(ours, &r);
+            let g2 = grads_of(theirs, &r);
             close(g1.get(&b).unwrap(), g2.get(&b).unwrap(), 1e-5);
         }
     }
 
     #[test]
     fn non_contiguous_operands_and_untracked_sides() {
-        let dev = Device::Cpu;
         // x transposed (strided), b a narrowed view; only b is trainable.
-        let x = Tensor::randn(0f32, 1., (7, 5, 3), &dev)
-            .unwrap()
-            .transpose(0, 2)
-            .unwrap();
-        let wide = Var::from_tensor(&Tensor::randn(0f32, 1., (3, 1, 14), &dev).unwrap()).unwrap();
+        let x = randn(&[7, 5, 3]).transpose(0, 2).unwrap();
+        let wide = Var::from_tensor(&randn(&[3, 1, 14])).unwrap();
         let b = wide.narrow(2, 2, 7).unwrap();
-        let r = Tensor::randn(0f32, 1., (3, 5, 7), &dev).unwrap();
+        let r = randn(&[3, 5, 7]);
         for mul in [false, true] {
             let (ours, theirs) = if mul {
                 (mul_(&x, &b), x.broadcast_mul(&b).unwrap())
@@ -499,13 +469,8 @@ mod tests {
                 (add(&x, &b).unwrap(), x.broadcast_add(&b).unwrap())
             };
             close(&ours, &theirs, 1e-6);
-            let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &r)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = grads_of(ours, &r);
+            let g2 = grads_of(theirs, &r);
             close(g1.get(&wide).unwrap(), g2.get(&wide).unwrap(), 1e-5);
         }
     }

@@ -302,39 +302,34 @@ impl candle_core::CustomOp2 for SoftmaxBwd {
 mod tests {
     use super::*;
     use crate::model::layers;
+    use crate::model::test_util::{grads_of, max_abs, randn};
     use candle_core::{Device, Var};
 
+    /// `max |a − b| ≤ tol · max(max |b|, 10⁻³)`.
     fn close(a: &Tensor, b: &Tensor, tol: f32) {
         assert_eq!(a.dims(), b.dims());
-        let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-3);
-        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
-            assert!((x - y).abs() <= tol * scale, "element {i}: {x} vs {y}");
-        }
+        let (err, scale) = (max_abs(&(a - b).unwrap()), max_abs(b).max(1e-3));
+        assert!(err <= tol * scale, "max error {err}, scale {scale}");
+    }
+
+    /// A seeded normal tensor with the given mean and standard deviation.
+    fn normal(shape: &[usize], mean: f64, std: f64) -> Tensor {
+        randn(shape).affine(std, mean).unwrap()
     }
 
     #[test]
     fn layer_norm_matches_the_composed_op_in_values_and_gradients() {
-        let dev = Device::Cpu;
         for shape in [&[3usize, 5, 7][..], &[1, 33], &[2, 3, 1, 64], &[4, 1]] {
             let d = *shape.last().unwrap();
-            let x =
-                Var::from_tensor(&(Tensor::randn(0f32, 2., shape, &dev).unwrap() + 3.0).unwrap())
-                    .unwrap();
-            let w = Var::from_tensor(&Tensor::randn(1f32, 0.5, d, &dev).unwrap()).unwrap();
-            let b = Var::from_tensor(&Tensor::randn(0f32, 0.5, d, &dev).unwrap()).unwrap();
-            let r = Tensor::randn(0f32, 1., shape, &dev).unwrap();
+            let x = Var::from_tensor(&normal(shape, 3.0, 2.0)).unwrap();
+            let w = Var::from_tensor(&normal(&[d], 1.0, 0.5)).unwrap();
+            let b = Var::from_tensor(&normal(&[d], 0.0, 0.5)).unwrap();
+            let r = randn(shape);
             let ours = layer_norm(&x, &w, &b, 1e-5).unwrap();
             let theirs = layers::layer_norm_composed(&x, &w, &b, 1e-5).unwrap();
             close(&ours, &theirs, 1e-5);
-            let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &r)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = grads_of(ours, &r);
+            let g2 = grads_of(theirs, &r);
             for v in [&x, &w, &b] {
                 close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-4);
             }
@@ -343,22 +338,16 @@ mod tests {
 
     #[test]
     fn layer_norm_of_a_strided_input_and_frozen_parameters() {
-        let dev = Device::Cpu;
-        let base = Var::from_tensor(&Tensor::randn(0f32, 1., (7, 4, 3), &dev).unwrap()).unwrap();
+        let base = Var::from_tensor(&randn(&[7, 4, 3])).unwrap();
         let x = base.transpose(0, 2).unwrap(); // (3, 4, 7), strided
-        let w = Tensor::randn(1f32, 0.5, 7, &dev).unwrap();
-        let b = Tensor::randn(0f32, 0.5, 7, &dev).unwrap();
-        let r = Tensor::randn(0f32, 1., (3, 4, 7), &dev).unwrap();
+        let w = normal(&[7], 1.0, 0.5);
+        let b = normal(&[7], 0.0, 0.5);
+        let r = randn(&[3, 4, 7]);
         let ours = layer_norm(&x, &w, &b, 1e-6).unwrap();
         let theirs = layers::layer_norm_composed(&x, &w, &b, 1e-6).unwrap();
         close(&ours, &theirs, 1e-5);
-        let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &r)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = grads_of(ours, &r);
+        let g2 = grads_of(theirs, &r);
         close(g1.get(&base).unwrap(), g2.get(&base).unwrap(), 1e-4);
         assert!(g1.get(&w).is_none());
     }
@@ -367,18 +356,13 @@ mod tests {
     fn softmax_matches_the_composed_op_in_values_and_gradients() {
         let dev = Device::Cpu;
         for shape in [&[3usize, 5, 7][..], &[2, 4, 16, 33], &[1, 1], &[5, 1]] {
-            let x = Var::from_tensor(&(Tensor::randn(0f32, 3., shape, &dev).unwrap())).unwrap();
-            let r = Tensor::randn(0f32, 1., shape, &dev).unwrap();
+            let x = Var::from_tensor(&normal(shape, 0.0, 3.0)).unwrap();
+            let r = randn(shape);
             let ours = softmax_last_dim(&x).unwrap();
             let theirs = layers::softmax_composed(&x).unwrap();
             close(&ours, &theirs, 1e-6);
-            let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (theirs * &r)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = grads_of(ours, &r);
+            let g2 = grads_of(theirs, &r);
             close(g1.get(&x).unwrap(), g2.get(&x).unwrap(), 1e-5);
         }
         // Masked keys (−1e9 added) get exactly zero weight and a finite gradient.

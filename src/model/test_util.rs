@@ -1,4 +1,5 @@
 //! Helpers shared by the model's unit tests (custom kernels against candle's own ops).
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
 
 thread_local! {
@@ -53,4 +54,23 @@ pub fn max_abs(t: &Tensor) -> f32 {
 pub fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims());
     max_abs(&(a - b).unwrap()) / (1.0 + max_abs(b))
+}
+
+/// The gradients of `Σ y·r` (a random projection of `y`), for comparing a kernel's backward with
+/// a reference's on the same `r`.
+pub fn grads_of(y: Tensor, r: &Tensor) -> GradStore {
+    (y * r).unwrap().sum_all().unwrap().backward().unwrap()
+}
+
+/// `|a − b| ≤ tol·(1 + |b|)` element by element, naming the first element that is not.
+pub fn assert_close(a: &Tensor, b: &Tensor, tol: f32) {
+    assert_eq!(a.dims(), b.dims());
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * (1.0 + y.abs()),
+            "element {i}: {x} vs {y}"
+        );
+    }
 }
