@@ -3,7 +3,6 @@
 //! from, and free-form metadata). Loading one for inference needs nothing else: the text encoder
 //! is referenced by hub repo and revision (or a directory), not copied. Both files are written to
 //! temporary names, synced and renamed, so a crash never leaves a half-written checkpoint.
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
@@ -168,19 +167,11 @@ pub fn save(varmap: &VarMap, meta: &CheckpointMeta, name: &Path) -> Result<(), C
         let _ = std::fs::remove_file(&tw);
         return Err(e);
     }
-    let tj = tmp_of(&json)?;
     let text = serde_json::to_string_pretty(meta).map_err(|e| CheckpointError::Json {
         path: json.display().to_string(),
         reason: e.to_string(),
     })?;
-    let r = std::fs::File::create(&tj)
-        .and_then(|mut f| f.write_all(text.as_bytes()))
-        .map_err(io(&tj));
-    if let Err(e) = r.and_then(|_| sync_and_rename(&tj, &json)) {
-        let _ = std::fs::remove_file(&tj);
-        return Err(e);
-    }
-    Ok(())
+    crate::util::fs::write_bytes(&json, text.as_bytes()).map_err(io(&json))
 }
 
 /// Read a checkpoint's description.

@@ -595,7 +595,7 @@ fn collect_task(
         };
         let staged = w.finish()?;
         annotate(&staged, &info(false), &seeds)?;
-        std::fs::rename(&staged, &partial)
+        crate::util::fs::commit(&staged, &partial)
             .map_err(io(&partial, "keeping the demos collected so far"))?;
         return Err(CollectError::Invalid(format!(
             "{e}; its {} demos are kept in {} and the same command resumes from them",
@@ -607,7 +607,7 @@ fn collect_task(
         Some(w) => {
             let staged = w.finish()?;
             annotate(&staged, &info(true), &seeds)?;
-            std::fs::rename(&staged, file)
+            crate::util::fs::commit(&staged, file)
                 .map_err(io(file, "renaming the finished file into place"))?;
             if partial.exists() {
                 std::fs::remove_file(&partial).map_err(io(
@@ -759,11 +759,8 @@ fn annotate(path: &Path, info: &Value, seeds: &[u64]) -> Result<(), CollectError
     }
     drop(data);
     f.flush().map_err(|e| ctx.h5("/", e))?;
+    // `util::fs::commit` syncs the file before the rename makes it visible.
     f.close().map_err(|e| ctx.h5("/", e))?;
-    // The data must be on disk before the rename makes the file visible.
-    std::fs::File::open(path)
-        .and_then(|h| h.sync_all())
-        .map_err(io(path, "syncing"))?;
     Ok(())
 }
 

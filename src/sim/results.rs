@@ -1198,23 +1198,10 @@ pub fn markdown(s: &Summary) -> String {
     out
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory, fsynced, then
-/// renamed; on failure the temporary file is removed and `path` is untouched.
+/// Writes `bytes` to `path` atomically ([`crate::util::fs::write_bytes`]): on failure `path` is
+/// untouched and no temporary is left.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let result = (|| {
-        let mut f = File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io_err(path, "write"))
+    crate::util::fs::write_bytes(path, bytes).map_err(io_err(path, "write"))
 }
 
 /// Writes `dir/summary.json` and `dir/summary.md`, each atomically (creating `dir` if needed).

@@ -7,9 +7,10 @@
 //! image crate). Drawing reuses [`crate::viz`]; points follow its conventions (normalised
 //! `grid_sample(align_corners=False)` coordinates on upright frames).
 //!
-//! Files appear complete or not at all: frames go to `NAME.EXT.tmp`, renamed to `NAME.EXT` by
-//! [`VideoWriter::finish`]; a writer dropped unfinished, or a failed finish, removes the temporary
-//! file.
+//! Files appear complete or not at all: frames go to the temporary `NAME.EXT.tmp-<pid>`
+//! ([`crate::util::fs::temp_path`]), committed to `NAME.EXT` by [`VideoWriter::finish`]; a writer
+//! dropped unfinished, or a failed finish, removes it, and creating a writer removes the
+//! temporaries of killed runs for the same file.
 
 use std::borrow::Cow;
 use std::ffi::OsStr;
@@ -373,6 +374,17 @@ fn with_ext(base: &Path, ext: &str) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// The temporary to write `path` through, after removing those of killed runs.
+fn temp_for(path: &Path) -> Result<PathBuf> {
+    let io = |source| VideoError::Io {
+        path: path.to_path_buf(),
+        what: "prepare the temporary file",
+        source,
+    };
+    crate::util::fs::remove_stale_temporaries(path).map_err(io)?;
+    crate::util::fs::temp_path(path).map_err(io)
+}
+
 impl VideoWriter {
     /// A video at `path_without_ext` + `.mp4` when an `ffmpeg` executable is on PATH, else
     /// + `.gif`.
@@ -397,7 +409,7 @@ impl VideoWriter {
                 if fps == 0 {
                     return Err(VideoError::Fps { path });
                 }
-                let tmp = with_ext(&path, "tmp");
+                let tmp = temp_for(&path)?;
                 let file = File::create(&tmp).map_err(|source| VideoError::Io {
                     path: path.clone(),
                     what: "create the video file",
@@ -429,7 +441,7 @@ impl VideoWriter {
         if fps == 0 {
             return Err(VideoError::Fps { path });
         }
-        let tmp = with_ext(&path, "tmp");
+        let tmp = temp_for(&path)?;
         Ok(VideoWriter {
             path,
             tmp,
@@ -661,7 +673,8 @@ impl VideoWriter {
                     .map_err(self.io("read back the video ffmpeg wrote"))?;
             }
         }
-        std::fs::rename(&self.tmp, &self.path).map_err(self.io("rename the video into place"))?;
+        crate::util::fs::commit(&self.tmp, &self.path)
+            .map_err(self.io("move the video into place"))?;
         self.finished = true;
         Ok(self.path.clone())
     }
@@ -907,6 +920,21 @@ mod tests {
     }
 
     #[test]
+    fn a_new_writer_removes_the_temporary_of_a_killed_run() {
+        let dir = tempfile::tempdir().unwrap();
+        // A pid above the kernel's pid_max: no such process.
+        let stale = dir.path().join("k.gif.tmp-4194321");
+        std::fs::write(&stale, b"GIF89a half").unwrap();
+        let mut w = VideoWriter::create_with(&dir.path().join("k"), 10, Format::Gif).unwrap();
+        if cfg!(target_os = "linux") {
+            assert!(!stale.exists());
+        }
+        w.push(&view(4, 4)).unwrap();
+        assert_eq!(w.finish().unwrap(), dir.path().join("k.gif"));
+        assert_eq!(dir_names(dir.path()), ["k.gif"]);
+    }
+
+    #[test]
     fn unfinished_or_empty_videos_leave_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let w = VideoWriter::create_with(&dir.path().join("a"), 10, Format::Gif).unwrap();
@@ -916,7 +944,10 @@ mod tests {
 
         let mut w = VideoWriter::create_with(&dir.path().join("b"), 10, Format::Gif).unwrap();
         w.push(&view(4, 4)).unwrap();
-        assert_eq!(dir_names(dir.path()), ["b.gif.tmp"]);
+        assert_eq!(
+            dir_names(dir.path()),
+            [format!("b.gif.tmp-{}", std::process::id())]
+        );
         drop(w);
 
         let mut w = VideoWriter::create_with(&dir.path().join("c"), 10, Format::Gif).unwrap();
@@ -981,7 +1012,11 @@ mod tests {
         let raw = std::fs::read(&path).unwrap();
         let want: Vec<u8> = frames.iter().flat_map(|f| f.as_raw().clone()).collect();
         assert_eq!(raw, want);
-        let args = std::fs::read_to_string(dir.path().join("ep.mp4.tmp.args")).unwrap();
+        let args = std::fs::read_to_string(
+            dir.path()
+                .join(format!("ep.mp4.tmp-{}.args", std::process::id())),
+        )
+        .unwrap();
         for a in [
             "-f rawvideo -pix_fmt rgb24 -s 21x11 -r 20 -i -",
             "-pix_fmt yuv420p",

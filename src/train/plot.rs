@@ -1069,7 +1069,7 @@ mod tests {
             assert!(img.pixels().any(|p| *p == c), "no {split} pixels");
         }
         // No temp file left behind.
-        assert!(!dir.path().join("metrics.png.tmp").exists());
+        assert!(!crate::util::fs::temp_path(&out).unwrap().exists());
         if let Ok(keep) = std::env::var("FRAM_PLOT_KEEP") {
             let _ = std::fs::copy(&out, keep);
         }

@@ -28,11 +28,11 @@ use crate::data::batch::BatchData;
 use crate::data::dataset::{Dataset, DatasetError, Expect, SampleRef};
 use crate::model::checkpoint::{self, CheckpointMeta};
 use crate::model::siglip_text::TextEncoder;
-use crate::model::toy_text::SplitMix64;
 use crate::model::{trainable_vars, FlowNoise, Fram, LossWeights, Observation, Targets};
 use crate::policy::{build_from_file, PolicyError};
 use crate::train::config::ConfigFile;
 use crate::train::optim::{Adam, AdamConfig, Ema};
+use crate::util::rng::SplitMix64;
 
 /// Why training stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -212,9 +212,7 @@ fn all_vars(varmap: &VarMap) -> Vec<(String, Var)> {
 fn write_json(path: &Path, value: &impl Serialize) -> Result<(), TrainError> {
     let text = serde_json::to_string_pretty(value)
         .map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
-    let mut f = std::fs::File::create(path).map_err(io(path))?;
-    f.write_all(text.as_bytes()).map_err(io(path))?;
-    f.sync_all().map_err(io(path))
+    crate::util::fs::write_bytes(path, text.as_bytes()).map_err(io(path))
 }
 
 fn sync_file(path: &Path) -> Result<(), TrainError> {
@@ -379,13 +377,8 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
                 .is_some_and(|s| s <= step)
         })
         .collect();
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(
-        &tmp,
-        kept.iter().map(|l| format!("{l}\n")).collect::<String>(),
-    )
-    .map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    let text: String = kept.iter().map(|l| format!("{l}\n")).collect();
+    crate::util::fs::write_bytes(path, text.as_bytes()).map_err(io(path))
 }
 
 fn scalar(t: &Tensor) -> Result<f64, TrainError> {

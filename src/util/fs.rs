@@ -6,6 +6,8 @@
 //! with `kill -9` or by the OOM killer cannot delete its temporary, so the next writer of the
 //! same final path removes the temporaries whose process no longer exists and reports them.
 //! Temporaries of a process that is still running are left alone (a concurrent writer).
+//! [`write_with`] / [`write_bytes`] put the three together for one file: every small file the
+//! library writes whole (summaries, JSON, PNGs, rewritten logs) goes through them.
 use std::ffi::OsString;
 use std::io;
 use std::path::{Path, PathBuf};
@@ -118,6 +120,37 @@ pub fn commit(tmp_path: &Path, final_path: &Path) -> io::Result<()> {
     }
 }
 
+/// Writes `path` so that it appears complete or not at all: the stale temporaries of killed
+/// runs beside it are removed, `write` fills a buffered temporary (`<name>.tmp-<pid>`), which is
+/// flushed and [`commit`]ted. On any error the temporary is removed and `path` is untouched.
+/// `io_err` turns the helper's own I/O errors into the caller's error type.
+pub fn write_with<E>(
+    path: &Path,
+    write: impl FnOnce(&mut io::BufWriter<std::fs::File>) -> Result<(), E>,
+    io_err: impl Fn(io::Error) -> E,
+) -> Result<(), E> {
+    remove_stale_temporaries(path).map_err(&io_err)?;
+    let tmp = temp_path(path).map_err(&io_err)?;
+    let result = (|| {
+        let mut w = io::BufWriter::new(std::fs::File::create(&tmp).map_err(&io_err)?);
+        write(&mut w)?;
+        w.into_inner()
+            .map_err(|e| io_err(e.into_error()))?
+            .sync_all()
+            .map_err(&io_err)?;
+        commit(&tmp, path).map_err(&io_err)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// [`write_with`] for bytes already in memory.
+pub fn write_bytes(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    write_with(path, |w| io::Write::write_all(w, bytes), |e| e)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,6 +202,41 @@ mod tests {
             assert!(!stale.exists());
         }
         assert!(keep.exists());
+    }
+
+    #[test]
+    fn write_bytes_replaces_the_file_and_clears_stale_temporaries() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("summary.json");
+        let stale = dir.path().join(format!("summary.json.tmp-{DEAD}"));
+        std::fs::write(&stale, b"half").unwrap();
+        std::fs::write(&out, b"old").unwrap();
+        write_bytes(&out, b"new").unwrap();
+        assert_eq!(std::fs::read(&out).unwrap(), b"new");
+        if cfg!(target_os = "linux") {
+            assert!(!stale.exists(), "the killed run's temporary is removed");
+        }
+        assert!(!temp_path(&out).unwrap().exists());
+    }
+
+    #[test]
+    fn a_failed_write_leaves_the_old_file_and_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("metrics.jsonl");
+        std::fs::write(&out, b"old").unwrap();
+        let err = write_with(
+            &out,
+            |w| {
+                io::Write::write_all(w, b"partial")?;
+                Err(io::Error::other("encoder failed"))
+            },
+            |e| e,
+        )
+        .expect_err("the writer's error is returned");
+        assert_eq!(err.to_string(), "encoder failed");
+        assert_eq!(std::fs::read(&out).unwrap(), b"old");
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "only the old file is left");
     }
 
     #[test]

@@ -23,7 +23,6 @@
 
 pub mod font;
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
@@ -102,7 +101,7 @@ pub enum VizError {
 }
 
 impl VizError {
-    /// The file the error is about (the final path, not the `.tmp` one).
+    /// The file the error is about (the final path, not its temporary).
     pub fn path(&self) -> &Path {
         match self {
             VizError::Io { path, .. } | VizError::Encode { path, .. } => path,
@@ -247,44 +246,31 @@ pub fn side_by_side(panels: &[RgbImage], gap: u32, background: Rgb<u8>) -> RgbIm
     out
 }
 
-/// Writes `img` as PNG to `path`: first to `path` + `.tmp`, then renames,
-/// so `path` never holds a partial file. On failure the `.tmp` file is
-/// removed and the error names `path`.
+/// Writes `img` as PNG to `path` atomically ([`crate::util::fs::write_with`]): `path` never
+/// holds a partial file, and on failure no temporary is left. Errors name `path`.
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), VizError> {
     use image::ImageEncoder;
 
-    let mut tmp_name = path.as_os_str().to_owned();
-    tmp_name.push(".tmp");
-    let tmp = PathBuf::from(tmp_name);
-    let io_err = |source| VizError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-
-    let result = (|| {
-        let file = std::fs::File::create(&tmp).map_err(io_err)?;
-        let mut writer = std::io::BufWriter::new(file);
-        image::codecs::png::PngEncoder::new(&mut writer)
-            .write_image(
-                img.as_raw(),
-                img.width(),
-                img.height(),
-                image::ExtendedColorType::Rgb8,
-            )
-            .map_err(|source| VizError::Encode {
-                path: path.to_path_buf(),
-                source,
-            })?;
-        writer.flush().map_err(io_err)?;
-        let file = writer.into_inner().map_err(|e| io_err(e.into_error()))?;
-        file.sync_all().map_err(io_err)?;
-        drop(file);
-        std::fs::rename(&tmp, path).map_err(io_err)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+    crate::util::fs::write_with(
+        path,
+        |writer| {
+            image::codecs::png::PngEncoder::new(writer)
+                .write_image(
+                    img.as_raw(),
+                    img.width(),
+                    img.height(),
+                    image::ExtendedColorType::Rgb8,
+                )
+                .map_err(|source| VizError::Encode {
+                    path: path.to_path_buf(),
+                    source,
+                })
+        },
+        |source| VizError::Io {
+            path: path.to_path_buf(),
+            source,
+        },
+    )
 }
 
 // ---------------------------------------------------------------------------
@@ -1444,7 +1430,7 @@ mod tests {
         save_png(&img, &path).unwrap();
         let back = image::open(&path).unwrap().to_rgb8();
         assert_eq!(back, img);
-        assert!(!dir.join("frame.png.tmp").exists());
+        assert!(!crate::util::fs::temp_path(&path).unwrap().exists());
         let names: Vec<_> = std::fs::read_dir(&dir)
             .unwrap()
             .map(|e| e.unwrap().file_name())
