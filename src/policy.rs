@@ -15,8 +15,9 @@ use crate::data::normalize::Normalization;
 use crate::model::checkpoint::{self, CheckpointError, CheckpointMeta, WeightSourceSpec};
 use crate::model::hub::{load_text_encoder, LoadError};
 use crate::model::siglip_text::{TextEncoder, TextError};
-use crate::model::toy_text::{toy_text_encoder, SplitMix64};
+use crate::model::toy_text::toy_text_encoder;
 use crate::model::{Fram, FramConfig, Observation};
+use crate::util::rng::SplitMix64;
 
 /// What can go wrong at inference.
 #[derive(Debug, thiserror::Error)]

@@ -1,6 +1,5 @@
 //! The tiny model on real data: overfits a batch built from the LIBERO fixture and its labels,
 //! and the trained weights run through the inference API after a checkpoint round trip.
-use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
@@ -10,16 +9,15 @@ use fram::data::libero::LiberoFile;
 use fram::label::job::{label_file, JobSettings};
 use fram::model::checkpoint::{self, CheckpointMeta, WeightSourceSpec};
 use fram::model::init::seeded_var_builder;
-use fram::model::toy_text::{toy_text_encoder, SplitMix64};
+use fram::model::toy_text::toy_text_encoder;
 use fram::model::{
     is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
 };
 use fram::policy::{Policy, PolicyObservation};
+use fram::util::rng::SplitMix64;
 
-fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5")
-}
+mod common;
+use common::fixture;
 
 #[test]
 fn tiny_model_overfits_a_fixture_batch_and_serves_it() {

@@ -561,22 +561,10 @@ fn fault_malformed_gives_malformed_then_recovers() {
     assert!(matches!(e, RtdeError::Malformed { .. }), "{e}");
 }
 
-/// SplitMix64.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-}
-
 #[test]
 fn server_survives_malformed_clients() {
     let (s, toy) = server();
-    let mut rng = Rng(7);
+    let mut rng = fram::util::rng::SplitMix64::new(7);
     let mut garbage: Vec<Vec<u8>> = vec![
         vec![0, 2, b'V'],                   // size below the header
         vec![0, 3, b'R'],                   // unknown type
@@ -588,8 +576,8 @@ fn server_survives_malformed_clients() {
     let mut nan = vec![0, 12, b'O', 0x7f, 0xf8, 0, 0, 0, 0, 0, 0, b'a'];
     garbage.push(std::mem::take(&mut nan));
     for _ in 0..20 {
-        let n = (rng.next() % 200) as usize + 3;
-        garbage.push((0..n).map(|_| rng.next() as u8).collect());
+        let n = (rng.next_u64() % 200) as usize + 3;
+        garbage.push((0..n).map(|_| rng.next_u64() as u8).collect());
     }
     for g in &garbage {
         let mut t = raw(&s);

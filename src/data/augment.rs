@@ -323,17 +323,10 @@ pub fn apply(image: &mut [f32], size: usize, labels: &mut [f32], a: &ViewAug) {
 mod tests {
     use super::*;
 
-    /// SplitMix64 → uniform [0, 1).
+    /// Uniform [0, 1) draws of the crate's generator.
     fn rng(seed: u64) -> impl FnMut() -> f64 {
-        let mut s = seed;
-        move || {
-            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 11) as f64 / (1u64 << 53) as f64
-        }
+        let mut r = crate::util::rng::SplitMix64::new(seed);
+        move || r.uniform()
     }
 
     fn random_image(size: usize, seed: u64) -> Vec<f32> {

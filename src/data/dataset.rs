@@ -12,14 +12,14 @@ use rayon::prelude::*;
 
 use crate::data::augment::{self, AugmentConfig};
 use crate::data::batch::{action_chunk, image_to_chw, BatchData};
+use crate::data::files::{combine_hashes, output_path};
 use crate::data::labels_file::{staleness, DemoLabels, LabelReader};
 use crate::data::libero::{DataError, LiberoFile, ObsAlignment};
 use crate::data::normalize::Normalization;
 use crate::data::robot_demos;
 use crate::data::task;
-use crate::label::job::{combine_hashes, output_path};
-use crate::label::POINT_DIM;
-use crate::model::toy_text::SplitMix64;
+use crate::geometry::layout::POINT_DIM;
+use crate::util::rng::SplitMix64;
 
 /// Why a dataset cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -109,7 +109,7 @@ pub struct Dataset {
 
 /// Expand files and directories into demo files (as `fram-label` does).
 pub fn demo_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, DatasetError> {
-    crate::label::job::collect_inputs(paths).map_err(|e| DatasetError::Invalid(e.to_string()))
+    crate::data::files::collect_inputs(paths).map_err(|e| DatasetError::Invalid(e.to_string()))
 }
 
 impl Dataset {

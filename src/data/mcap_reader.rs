@@ -1870,17 +1870,8 @@ mod tests {
 
     /// Deterministic pseudo-random bytes.
     fn noise(seed: u64, n: usize) -> Vec<u8> {
-        let mut x = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..n)
-            .map(|_| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                (x >> 24) as u8
-            })
-            .collect()
+        let mut rng = crate::util::rng::SplitMix64::new(seed);
+        (0..n).map(|_| (rng.next_u64() >> 24) as u8).collect()
     }
 
     #[test]

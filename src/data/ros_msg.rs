@@ -1899,13 +1899,8 @@ float64[] xs [1.0, 2.0]   # default array
 
     #[test]
     fn random_schema_text_never_panics() {
-        let mut state = 0x9E37_79B9_7F4A_7C15u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut rng = crate::util::rng::SplitMix64::new(0x9E37_79B9_7F4A_7C15);
+        let mut next = move || rng.next_u64();
         let alphabet: Vec<char> = "abcxyzAB019_/[]<=#\"' \n\t=-.MSG:int32string"
             .chars()
             .collect();

@@ -579,13 +579,8 @@ mod tests {
         let n = 120;
         let t = frames(n);
         // Deterministic pseudo-noise.
-        let mut state = 0x1234_5678_u64;
-        let mut noise = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.01
-        };
+        let mut rng = crate::util::rng::SplitMix64::new(0x1234_5678);
+        let mut noise = || rng.uniform_in(-0.005, 0.005);
         let pts: Vec<_> = t
             .iter()
             .map(|&ti| {
@@ -806,13 +801,8 @@ mod tests {
 
     #[test]
     fn random_inputs_give_finite_output() {
-        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut rnd = move || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::util::rng::SplitMix64::new(0x9e37_79b9_7f4a_7c15);
+        let mut rnd = move || rng.uniform();
         for case in 0..300 {
             let n = 2 + (rnd() * 150.0) as usize;
             let mut t = Vec::with_capacity(n);

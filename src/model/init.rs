@@ -7,7 +7,7 @@ use candle_nn::init::{FanInOut, NormalOrUniform};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder, VarMap};
 
-use super::toy_text::SplitMix64;
+use crate::util::rng::SplitMix64;
 
 struct Seeded {
     varmap: VarMap,

@@ -437,15 +437,7 @@ mod tests {
     use candle_nn::VarMap;
 
     fn lcg_vec(seed: u64, n: usize, lo: f64, hi: f64) -> Vec<f64> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                lo + (hi - lo) * ((s >> 11) as f64 / (1u64 << 53) as f64)
-            })
-            .collect()
+        crate::util::rng::SplitMix64::new(seed).uniforms(n, lo, hi)
     }
 
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {

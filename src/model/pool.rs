@@ -297,14 +297,9 @@ mod tests {
     /// Distinct values (no ties), both signs.
     fn input(dims: (usize, usize, usize, usize), seed: u64) -> Var {
         let n = dims.0 * dims.1 * dims.2 * dims.3;
-        let mut x = seed.wrapping_mul(0x9E3779B97F4A7C15) | 1;
+        let mut rng = crate::util::rng::SplitMix64::new(seed);
         let v: Vec<f32> = (0..n)
-            .map(|i| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                ((x >> 41) as f32 / (1u64 << 23) as f32 - 0.5) + i as f32 * 1e-7
-            })
+            .map(|i| rng.uniform_in(-0.5, 0.5) as f32 + i as f32 * 1e-7)
             .collect();
         Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).expect("tensor")).expect("var")
     }

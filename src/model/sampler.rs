@@ -211,20 +211,7 @@ mod tests {
             .unwrap()
     }
 
-    /// Deterministic pseudo-random numbers in [0, 1).
-    struct Lcg(u64);
-    impl Lcg {
-        fn next(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn vec(&mut self, n: usize, lo: f64, hi: f64) -> Vec<f64> {
-            (0..n).map(|_| lo + (hi - lo) * self.next()).collect()
-        }
-    }
+    use crate::util::rng::SplitMix64;
 
     #[test]
     fn hand_computed_values() {
@@ -320,20 +307,20 @@ mod tests {
     fn gradients_match_finite_differences() {
         let dev = Device::Cpu;
         let (b, c, h, w, n) = (2usize, 3usize, 5usize, 6usize, 7usize);
-        let mut rng = Lcg(42);
-        let fv = rng.vec(b * c * h * w, -1.0, 1.0);
+        let mut rng = SplitMix64::new(42);
+        let fv = rng.uniforms(b * c * h * w, -1.0, 1.0);
         // Points in (−1.1, 1.1), rejecting those within 1e-3 of a kink (integer pixel-centre
         // coordinate, i.e. a cell centre, or the clamp borders). Some are outside the map.
         let mut pv = Vec::new();
         while pv.len() < b * n * 2 {
             let size = if pv.len() % 2 == 0 { w } else { h };
-            let u = -1.1 + 2.2 * rng.next();
+            let u = -1.1 + 2.2 * rng.uniform();
             let xc = ((u + 1.0) * size as f64 - 1.0) / 2.0;
             if (xc - xc.round()).abs() > 1e-3 {
                 pv.push(u);
             }
         }
-        let rv = rng.vec(b * n * c, -1.0, 1.0);
+        let rv = rng.uniforms(b * n * c, -1.0, 1.0);
         let r = Tensor::from_vec(rv, (b, n, c), &dev).unwrap();
         let loss = |f: &[f64], p: &[f64]| -> f64 {
             let f = Tensor::from_vec(f.to_vec(), (b, c, h, w), &dev).unwrap();
@@ -400,9 +387,9 @@ mod tests {
         let dev = Device::Cpu;
         let (b, c, h, w) = (2, 3, 5, 6);
         let f = Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap();
-        let mut rng = Lcg(7);
+        let mut rng = SplitMix64::new(7);
         // Includes points near and beyond the border so per-sample clamping matters.
-        let mut pv = rng.vec(b * 4 * 2, -0.9, 0.9);
+        let mut pv = rng.uniforms(b * 4 * 2, -0.9, 0.9);
         pv[0] = 0.97;
         pv[1] = -1.2;
         let p = Tensor::from_vec(pv, (b, 4, 2), &dev)

@@ -16,15 +16,9 @@ pub fn randn(shape: &[usize]) -> Tensor {
         d.set(n + 1);
         n
     });
-    let mut state = 0x9E37_79B9_7F4A_7C15u64.wrapping_mul(n + 1);
-    let mut next = || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        // 53 random bits in (0, 1].
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64 + f64::EPSILON
-    };
+    let mut rng = crate::util::rng::SplitMix64::new(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(n + 1));
+    // In (0, 1], so that the logarithm below is finite.
+    let mut next = || rng.uniform() + f64::EPSILON;
     let len: usize = shape.iter().product();
     let mut v = Vec::with_capacity(len);
     while v.len() < len {

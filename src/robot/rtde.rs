@@ -1681,27 +1681,7 @@ mod tests {
         ));
     }
 
-    /// SplitMix64.
-    struct Rng(u64);
-    impl Rng {
-        fn next(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            z ^ (z >> 31)
-        }
-        fn below(&mut self, n: usize) -> usize {
-            if n == 0 {
-                0
-            } else {
-                (self.next() % n as u64) as usize
-            }
-        }
-        fn bytes(&mut self, n: usize) -> Vec<u8> {
-            (0..n).map(|_| self.next() as u8).collect()
-        }
-    }
+    use crate::util::rng::SplitMix64 as Rng;
 
     fn valid_packets() -> Vec<(Packet, Direction)> {
         use Direction::*;
@@ -1846,7 +1826,7 @@ mod tests {
     #[test]
     fn decode_never_panics_and_is_consistent() {
         let b = book();
-        let mut rng = Rng(0x5eed_1234_abcd_0001);
+        let mut rng = Rng::new(0x5eed_1234_abcd_0001);
         let valid: Vec<(Packet, Vec<u8>, Direction)> = valid_packets()
             .into_iter()
             .map(|(p, d)| {
@@ -1888,7 +1868,7 @@ mod tests {
                 }
                 // huge size
                 3 => {
-                    let s = 0xff00 | rng.next() as u16;
+                    let s = 0xff00 | rng.next_u64() as u16;
                     buf[..2].copy_from_slice(&s.to_be_bytes());
                     let extra = rng.below(300);
                     buf.extend(rng.bytes(extra));
@@ -1915,7 +1895,7 @@ mod tests {
                 _ => {
                     for _ in 0..1 + rng.below(4) {
                         let at = rng.below(buf.len());
-                        buf[at] = rng.next() as u8;
+                        buf[at] = rng.next_u64() as u8;
                     }
                 }
             }

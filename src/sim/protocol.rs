@@ -585,17 +585,14 @@ mod tests {
 
     #[test]
     fn random_bytes_never_panic() {
-        let mut state = 0x1234_5678_u64;
+        let mut rng = crate::util::rng::SplitMix64::new(0x1234_5678);
         let good = encode(&sample());
         for i in 0..2000 {
             let mut bytes = good.clone();
             // Flip a few random bytes of a valid frame (header fields included).
             for _ in 0..1 + i % 4 {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                let pos = (state >> 33) as usize % bytes.len();
-                bytes[pos] = (state >> 17) as u8;
+                let pos = rng.below(bytes.len());
+                bytes[pos] = rng.next_u64() as u8;
             }
             let _ = read_message(&mut bytes.as_slice());
         }

@@ -707,17 +707,8 @@ mod tests {
 
     /// Deterministic pseudo-random values in [-1, 1).
     fn noise(n: usize, seed: u64) -> Vec<f32> {
-        let mut x = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..n)
-            .map(|_| {
-                x = x
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
-            })
-            .collect()
+        let mut rng = crate::util::rng::SplitMix64::new(seed);
+        (0..n).map(|_| rng.uniform_in(-1.0, 1.0) as f32).collect()
     }
 
     #[test]
