@@ -4,6 +4,7 @@
 //! normalised coordinates in the `grid_sample(align_corners=False)` convention on the *upright* image.
 pub mod camera;
 pub mod distortion;
+pub mod layout;
 pub mod mjcf;
 pub mod rotation;
 pub mod ur5e;

@@ -82,8 +82,21 @@ pub fn slerp(a: &Rotation3<f64>, b: &Rotation3<f64>, s: f64) -> Rotation3<f64> {
 /// Orientation of a sequence of frame orientations at a continuous time `tau` (frame index),
 /// slerping between the two neighbouring frames. `tau` is clamped into the sequence.
 pub fn interpolate_sequence(seq: &[Rotation3<f64>], tau: f64) -> Rotation3<f64> {
+    interpolate(seq, tau, Rotation3::identity(), slerp)
+}
+
+/// [`interpolate_sequence`] for a sequence of unit quaternions (the label generator's EE track).
+pub fn interpolate_quaternions(seq: &[UnitQuaternion<f64>], tau: f64) -> UnitQuaternion<f64> {
+    interpolate(seq, tau, UnitQuaternion::identity(), |a, b, s| {
+        a.try_slerp(b, s, 1e-12).unwrap_or(*a)
+    })
+}
+
+/// The value of `seq` at continuous index `tau` (clamped into the sequence): an element at an
+/// integer index, else `between` of its two neighbours; `empty` for an empty sequence.
+fn interpolate<T: Copy>(seq: &[T], tau: f64, empty: T, between: impl Fn(&T, &T, f64) -> T) -> T {
     match seq.len() {
-        0 => Rotation3::identity(),
+        0 => empty,
         1 => seq[0],
         n => {
             let tau = tau.clamp(0.0, (n - 1) as f64);
@@ -94,7 +107,7 @@ pub fn interpolate_sequence(seq: &[Rotation3<f64>], tau: f64) -> Rotation3<f64> 
             } else if s >= 1.0 {
                 seq[i + 1]
             } else {
-                slerp(&seq[i], &seq[i + 1], s)
+                between(&seq[i], &seq[i + 1], s)
             }
         }
     }

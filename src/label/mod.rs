@@ -17,19 +17,16 @@ pub mod spline;
 pub mod subtask;
 pub mod ur_track;
 
-use nalgebra::{Isometry3, Point3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use crate::data::labels_file::{DemoLabels, ViewLabels};
-use crate::geometry::rotation::to_rot6d;
+use crate::geometry::rotation::interpolate_quaternions;
 use crate::geometry::Validity;
 pub use scene::{RobotNames, Scene, ViewCamera, ViewMount};
 use spline::{PiecewiseCubic, SplineError};
 
-/// Floats per label point.
-pub const POINT_DIM: usize = 9;
-/// Floats of the state s_t.
-pub const STATE_DIM: usize = 10;
+use crate::geometry::layout::{state_vector, POINT_DIM, STATE_DIM};
 
 /// Parameters of the label generator.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -140,24 +137,6 @@ impl EeTrack {
     }
 }
 
-/// Orientation at continuous time `tau`, slerping between neighbouring frames.
-fn orientation_at(rot: &[UnitQuaternion<f64>], tau: f64) -> UnitQuaternion<f64> {
-    let n = rot.len();
-    if n == 1 {
-        return rot[0];
-    }
-    let tau = tau.clamp(0.0, (n - 1) as f64);
-    let i = (tau.floor() as usize).min(n - 2);
-    let s = tau - i as f64;
-    if s <= 0.0 {
-        rot[i]
-    } else if s >= 1.0 {
-        rot[i + 1]
-    } else {
-        rot[i].try_slerp(&rot[i + 1], s, 1e-12).unwrap_or(rot[i])
-    }
-}
-
 /// Label every frame of a demo. Frames are processed in parallel.
 pub fn label_demo(
     name: &str,
@@ -217,26 +196,6 @@ pub fn label_demo(
     })
 }
 
-/// The state s_t the policy sees: EE position in the robot base frame (3), EE orientation in the
-/// base frame as rot6d (6), gripper opening (finger qpos[0] − qpos[1]). The label files store it
-/// and `fram-eval` computes it from the live simulator with this same function.
-pub fn state_vector(
-    world_from_base: &Isometry3<f64>,
-    ee_pos_world: &Vector3<f64>,
-    ee_rot_world: &UnitQuaternion<f64>,
-    gripper_opening: f64,
-) -> [f32; STATE_DIM] {
-    let p = world_from_base.inverse_transform_point(&Point3::from(*ee_pos_world));
-    let r: Rotation3<f64> =
-        (world_from_base.rotation.inverse() * ee_rot_world).to_rotation_matrix();
-    let mut s = [0f32; STATE_DIM];
-    for (o, x) in s.iter_mut().zip(p.iter().chain(to_rot6d(&r).iter())) {
-        *o = *x as f32;
-    }
-    s[9] = gripper_opening as f32;
-    s
-}
-
 /// Sample times and base-frame positions of the K label points of frame t.
 pub fn sample_interval(
     t: usize,
@@ -294,7 +253,7 @@ fn label_frame(
                     .world_from_base
                     .transform_point(&Point3::from(*p))
                     .coords,
-                orientation_at(&track.rot, *tau),
+                interpolate_quaternions(&track.rot, *tau),
             )
         })
         .collect();

@@ -6,8 +6,8 @@ use image::{Rgb, RgbImage};
 
 use crate::data::labels_file::{DemoLabels, LabelHeader};
 use crate::data::libero::LiberoFile;
+use crate::geometry::layout::POINT_DIM;
 use crate::label::job::JobError;
-use crate::label::POINT_DIM;
 use crate::viz::{render_panel, side_by_side, Panel, Style, TrajPoint};
 
 /// Render frame `t` of a labelled demo: one panel per view, side by side.

@@ -170,7 +170,7 @@ impl FramConfig {
     }
 
     /// Floats per trajectory point (u, v, d, 6-D orientation offset).
-    pub const POINT_DIM: usize = 9;
+    pub const POINT_DIM: usize = crate::geometry::layout::POINT_DIM;
 
     /// Reject inconsistent widths with a message naming the setting.
     pub fn validate(&self) -> Result<(), String> {

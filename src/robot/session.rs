@@ -25,6 +25,7 @@ use image::RgbImage;
 use nalgebra::{Isometry3, Point3};
 
 use crate::data::recording_layout::Arm;
+use crate::geometry::layout::state_vector;
 use crate::geometry::ur5e::{from_ur_pose_vector, ur_pose_vector};
 use crate::policy::{Policy, PolicyObservation};
 use crate::robot::camera::{policy_image, FrameSource};
@@ -628,30 +629,27 @@ pub fn run(
                     let t0 = shared.now();
                     let mut state = Vec::with_capacity(10 * n);
                     let mut starts = Vec::with_capacity(n);
-                    for (a, st) in arms.iter().zip(&states) {
+                    for (i, (a, st)) in arms.iter().zip(&states).enumerate() {
                         let tcp = st.tcp.unwrap_or_else(Isometry3::identity);
                         let flange_rot = tcp.rotation * a.tcp_offset.rotation.inverse();
-                        // The opening is set below from the gripper command in force.
-                        let s10 = crate::label::state_vector(
-                            &Isometry3::identity(),
-                            &tcp.translation.vector,
-                            &flange_rot,
-                            0.0,
-                        );
-                        state.extend_from_slice(&s10);
-                        starts.push(tcp);
-                    }
-                    // The opening in the state, as in the data: 0 closed, open_width open.
-                    for (i, a) in arms.iter().enumerate() {
+                        // The opening as in the data (0 closed, open_width open), from the
+                        // gripper command in force.
                         let closed = lock(&shared.plans[i])
                             .as_ref()
                             .and_then(|(_, p, _)| p.closed_at(t0))
                             .unwrap_or(false);
-                        state[i * 10 + 9] = if closed {
+                        let opening = if closed {
                             0.0
                         } else {
-                            a.spec.gripper.open_width as f32
+                            a.spec.gripper.open_width
                         };
+                        state.extend_from_slice(&state_vector(
+                            &Isometry3::identity(),
+                            &tcp.translation.vector,
+                            &flange_rot,
+                            opening,
+                        ));
+                        starts.push(tcp);
                     }
                     let images: Vec<&RgbImage> = frames.iter().map(|f| &f.0).collect();
                     let captured = frames

@@ -220,11 +220,14 @@ pub struct RobotFrame {
 }
 
 impl RobotFrame {
-    /// s_t exactly as in the label files (see [`crate::label::state_vector`]).
-    pub fn state(&self, world_from_base: &Isometry3<f64>) -> [f32; crate::label::STATE_DIM] {
+    /// s_t exactly as in the label files (see [`crate::geometry::layout::state_vector`]).
+    pub fn state(
+        &self,
+        world_from_base: &Isometry3<f64>,
+    ) -> [f32; crate::geometry::layout::STATE_DIM] {
         let [x, y, z, w] = self.eef_quat;
         let q = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
-        crate::label::state_vector(
+        crate::geometry::layout::state_vector(
             world_from_base,
             &Vector3::from(self.eef_pos),
             &q,
