@@ -4,7 +4,6 @@
 //! `inspect` draws it, `fram-train` trains on it; damaged and inconsistent recordings fail with
 //! errors naming what is wrong.
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use fram::data::cdr::{self, Value};
 use fram::data::labels_file::LabelReader;
@@ -26,32 +25,9 @@ const K: [f64; 9] = [210.0, 0.0, 161.0, 0.0, 208.0, 119.0, 0.0, 0.0, 1.0];
 const D: [f64; 5] = [-0.08, 0.01, 0.001, -0.0005, 0.0];
 const INSTRUCTION: &str = "stack the three cups in order, blue on top";
 
-#[path = "common/norm.rs"]
-mod norm;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn bin(name: &str) -> Command {
-    let exe = match name {
-        "fram-label" => env!("CARGO_BIN_EXE_fram-label"),
-        _ => env!("CARGO_BIN_EXE_fram-train"),
-    };
-    let mut c = Command::new(exe);
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
-}
-
-fn run(cmd: &mut Command) -> (bool, String) {
-    let out = cmd.output().expect("binary runs");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
-}
+mod common;
+use common::norm;
+use common::{bin, root, run};
 
 /// What to get wrong in a recording.
 #[derive(Default, Clone, Copy)]
@@ -258,7 +234,7 @@ fn write_recording(path: &Path, faults: Faults) {
                 let mut v = js.value();
                 set_stamp(&mut v, t);
                 let q = joints(arm, i as f64 / (2.0 * FPS));
-                let names = fram::label::mcap_job::UR_JOINTS
+                let names = fram::geometry::ur5e::UR_JOINTS
                     .iter()
                     .map(|n| Value::from(format!("{side}_{n}")))
                     .collect();

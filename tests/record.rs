@@ -10,8 +10,8 @@ use std::sync::Arc;
 use fram::data::labels_file::LabelReader;
 use fram::data::mcap_reader::Recording;
 use fram::data::recording_layout::{Arm, Layout};
+use fram::geometry::ur5e::UR_JOINTS;
 use fram::geometry::Ur5e;
-use fram::label::mcap_job::UR_JOINTS;
 use fram::robot::record::{SessionRecorder, EVENTS_TOPIC};
 use image::RgbImage;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
@@ -25,9 +25,8 @@ const D: [f64; 5] = [-0.08, 0.01, 0.001, -0.0005, 0.0];
 const T0: i64 = 1_700_000_000_000_000_000;
 const TRAJ_POINTS: usize = 16;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
+use common::root;
 
 fn shipped_arms() -> Vec<Arm> {
     Layout::load(&root().join("configs/ur5e_dual.toml"))

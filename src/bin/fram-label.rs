@@ -162,8 +162,8 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
         previews: a.gen.preview,
         ..JobSettings::default()
     };
-    let inputs = job::collect_inputs(&a.inputs)?;
-    job::check_collisions(&inputs, &a.out)?;
+    let inputs = fram::data::files::collect_inputs(&a.inputs)?;
+    fram::data::files::check_collisions(&inputs, &a.out)?;
     let total: usize = inputs
         .iter()
         .map(|i| job::count_demos(i).unwrap_or(0))

@@ -3,6 +3,7 @@ pub mod augment;
 pub mod batch;
 pub mod cdr;
 pub mod dataset;
+pub mod files;
 pub mod labels_file;
 pub mod libero;
 pub mod libero_writer;

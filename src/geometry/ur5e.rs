@@ -21,6 +21,17 @@ use std::f64::consts::FRAC_PI_2;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
+/// The six UR joint names, base to wrist (after an arm's prefix), in the order of `actual_q`
+/// and of the DH table.
+pub const UR_JOINTS: [&str; 6] = [
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+];
+
 /// Errors of this module.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Ur5eError {

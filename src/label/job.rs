@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
+use crate::data::files::{combine_hashes, output_path, FilesError};
 use crate::data::labels_file::{DemoLabels, LabelHeader, LabelWriter, FORMAT};
 use crate::data::libero::{DataError, DemoPoses, LiberoFile};
 use crate::geometry::{rotation::from_axis_angle, MjcfError};
@@ -46,10 +47,8 @@ pub enum JobError {
     },
     #[error(transparent)]
     Viz(#[from] VizError),
-    #[error("no {kind} found in {paths}")]
-    NoInputs { kind: &'static str, paths: String },
-    #[error("{a} and {b} would both write {out}: label them into different --out directories")]
-    Collision { a: String, b: String, out: String },
+    #[error(transparent)]
+    Files(#[from] FilesError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JobError + '_ {
@@ -95,89 +94,6 @@ pub struct FileSummary {
     pub removed_temporaries: Vec<PathBuf>,
 }
 
-/// Expand files and directories (recursively) into the sorted list of demo files to label:
-/// `*.hdf5` except our own `*.labels.hdf5`. Explicit files are taken as they are.
-pub fn collect_inputs(paths: &[PathBuf]) -> Result<Vec<PathBuf>, JobError> {
-    collect_files(paths, &is_demo_file, "LIBERO .hdf5 files")
-}
-
-/// Expand files and directories (recursively, keeping the files `keep` accepts) into a sorted
-/// list; explicit files are taken as they are (a missing one is reported when it is opened).
-/// `kind` names the files in the error when there are none.
-pub fn collect_files(
-    paths: &[PathBuf],
-    keep: &dyn Fn(&Path) -> bool,
-    kind: &'static str,
-) -> Result<Vec<PathBuf>, JobError> {
-    let mut out = Vec::new();
-    for p in paths {
-        if p.is_dir() {
-            let mut stack = vec![p.clone()];
-            while let Some(d) = stack.pop() {
-                for entry in std::fs::read_dir(&d).map_err(io(&d))? {
-                    let path = entry.map_err(io(&d))?.path();
-                    if path.is_dir() {
-                        stack.push(path);
-                    } else if keep(&path) {
-                        out.push(path);
-                    }
-                }
-            }
-        } else {
-            out.push(p.clone());
-        }
-    }
-    out.sort();
-    out.dedup();
-    if out.is_empty() {
-        let list: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
-        return Err(JobError::NoInputs {
-            kind,
-            paths: list.join(", "),
-        });
-    }
-    Ok(out)
-}
-
-fn is_demo_file(p: &Path) -> bool {
-    let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
-    name.ends_with(".hdf5") && !name.ends_with(".labels.hdf5")
-}
-
-/// `DIR/X.labels.hdf5` for input `X.hdf5`.
-pub fn output_path(out_dir: &Path, input: &Path) -> PathBuf {
-    let stem = input
-        .file_name()
-        .and_then(|n| n.to_str())
-        .map(|n| n.strip_suffix(".hdf5").unwrap_or(n))
-        .unwrap_or("labels");
-    out_dir.join(format!("{stem}.labels.hdf5"))
-}
-
-/// Refuse runs where two inputs map to the same output file.
-pub fn check_collisions(inputs: &[PathBuf], out_dir: &Path) -> Result<(), JobError> {
-    check_collisions_by(inputs, &|i| output_path(out_dir, i))
-}
-
-/// Refuse runs where two inputs map to the same output file under `output_of`.
-pub fn check_collisions_by(
-    inputs: &[PathBuf],
-    output_of: &dyn Fn(&Path) -> PathBuf,
-) -> Result<(), JobError> {
-    let mut seen = std::collections::HashMap::new();
-    for i in inputs {
-        let o = output_of(i);
-        if let Some(prev) = seen.insert(o.clone(), i.clone()) {
-            return Err(JobError::Collision {
-                a: prev.display().to_string(),
-                b: i.display().to_string(),
-                out: o.display().to_string(),
-            });
-        }
-    }
-    Ok(())
-}
-
 /// The EE track of a LIBERO demo: grip-site positions, hand orientations from `ee_ori`, gripper
 /// command from `actions[:, 6]`, gripper opening `q[0] − q[1]`.
 pub fn track_from_poses(p: &DemoPoses) -> EeTrack {
@@ -202,19 +118,6 @@ pub fn count_demos(input: &Path) -> Result<usize, JobError> {
 pub fn file_pose_hash<'a>(demos: impl IntoIterator<Item = &'a DemoPoses>) -> u64 {
     let hashes: Vec<u64> = demos.into_iter().map(|p| p.pose_hash()).collect();
     combine_hashes(&hashes)
-}
-
-/// FNV-1a 64 over the little-endian bytes of per-demo hashes, in demo order: a label file's
-/// `source_pose_hash` (LIBERO and robot demo files alike).
-pub fn combine_hashes(hashes: &[u64]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for x in hashes {
-        for b in x.to_le_bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01b3);
-        }
-    }
-    h
 }
 
 /// Label one demo file into `out_dir`. `on_demo` is called once per labelled demo.

@@ -19,6 +19,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use rayon::prelude::*;
 
 use crate::data::cdr::Value;
+use crate::data::files::{check_collisions_by, collect_files, combine_hashes, output_path};
 use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWriter, FORMAT};
 use crate::data::libero::{DataError, LiberoFile};
 use crate::data::mcap_reader::{McapError, Message, Recording, Truncation};
@@ -30,22 +31,11 @@ use crate::data::ros_image;
 use crate::data::ros_msg::normalize_type_name;
 use crate::geometry::camera::Lens;
 use crate::geometry::distortion::CameraModel;
+use crate::geometry::ur5e::UR_JOINTS;
 use crate::geometry::Ur5e;
-use crate::label::job::{
-    check_collisions_by, collect_files, combine_hashes, output_path, JobError,
-};
+use crate::label::job::JobError;
 use crate::label::ur_track::{self, held, joints_at, nearest_at, pose_at, segments, Pick};
 use crate::label::{label_demo, preview, LabelConfig, LabelError, Scene, ViewCamera, ViewMount};
-
-/// The six UR joint names, base to wrist (after the arm's prefix).
-pub const UR_JOINTS: [&str; 6] = [
-    "shoulder_pan_joint",
-    "shoulder_lift_joint",
-    "elbow_joint",
-    "wrist_1_joint",
-    "wrist_2_joint",
-    "wrist_3_joint",
-];
 
 /// What can go wrong turning one recording into training data.
 #[derive(Debug, thiserror::Error)]

@@ -41,7 +41,7 @@ use crate::data::cdr::{self, CdrError, Value};
 use crate::data::mcap_writer::{ChunkCompression, McapWriteError, McapWriter, WriterOptions};
 use crate::data::recording_layout::{Arm, GripperSpec, GripperType};
 use crate::data::ros_msg::{schemas, MsgRegistry};
-use crate::label::mcap_job::UR_JOINTS;
+use crate::geometry::ur5e::UR_JOINTS;
 
 const JOINT_STATE: &str = "sensor_msgs/msg/JointState";
 const FLOAT64: &str = "std_msgs/msg/Float64";

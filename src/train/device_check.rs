@@ -609,7 +609,7 @@ fn label(demos: &[PathBuf], out: &Path) -> Result<(), DeviceCheckError> {
         path: path.display().to_string(),
         message,
     };
-    let inputs = job::collect_inputs(demos).map_err(|e| err(out, e.to_string()))?;
+    let inputs = crate::data::files::collect_inputs(demos).map_err(|e| err(out, e.to_string()))?;
     std::fs::create_dir_all(out).map_err(|source| DeviceCheckError::Io {
         path: out.display().to_string(),
         source,
@@ -619,7 +619,7 @@ fn label(demos: &[PathBuf], out: &Path) -> Result<(), DeviceCheckError> {
         ..JobSettings::default()
     };
     for input in &inputs {
-        if job::output_path(out, input).exists() {
+        if crate::data::files::output_path(out, input).exists() {
             continue;
         }
         job::label_file(input, out, &settings, &|| {}).map_err(|e| err(input, e.to_string()))?;
