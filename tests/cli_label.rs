@@ -1,29 +1,14 @@
 //! `fram-label` end to end on the real-simulator fixture and on corrupted copies of it.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use fram::data::labels_file::LabelReader;
 
-fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5")
-}
+mod common;
+use common::{fixture, run};
 
-/// The binary under test; see `tests/train.rs` for why children do not take HDF5 file locks.
 fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_fram-label"));
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
-}
-
-fn run(cmd: &mut Command) -> (bool, String) {
-    let out = cmd.output().expect("fram-label runs");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
+    common::bin("fram-label")
 }
 
 fn files_in(dir: &Path) -> Vec<String> {

@@ -21,58 +21,9 @@ fn turn() -> std::sync::MutexGuard<'static, ()> {
         .unwrap_or_else(|e| e.into_inner())
 }
 
-#[path = "common/cameras.rs"]
-mod cameras;
-use cameras::write_camera_recording;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn bin(exe: &str) -> Command {
-    let mut c = Command::new(exe);
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
-}
-
-fn output(cmd: &mut Command) -> (bool, String) {
-    let out = cmd.output().expect("binary runs");
-    (
-        out.status.success(),
-        format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ),
-    )
-}
-
-/// A tiny untrained checkpoint with the dual-arm shapes (views, 20-D state, 14-D actions).
-fn tiny_checkpoint(dir: &Path) -> PathBuf {
-    let tiny = std::fs::read_to_string(root().join("configs/tiny.toml")).expect("tiny.toml");
-    let base = tiny
-        .split("\n[data]")
-        .next()
-        .expect("text")
-        .replace(
-            "views = [\"agentview\", \"eye_in_hand\"]",
-            "views = [\"left_wrist\", \"right_wrist\"]",
-        )
-        .replace("state_dim = 10 ", "state_dim = 20 ")
-        .replace("action_dim = 7 ", "action_dim = 14 ");
-    let cfg = dir.join("tiny_dual.toml");
-    std::fs::write(&cfg, format!("{base}\n[data]\ndemos = [\"unused\"]\n")).expect("config");
-    let name = dir.join("tiny_dual");
-    let (ok, text) = output(
-        bin(env!("CARGO_BIN_EXE_fram-train"))
-            .args(["init", "--identity-normalization", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&name),
-    );
-    assert!(ok, "{text}");
-    name
-}
+mod common;
+use common::cameras::write_camera_recording;
+use common::{bin, root, run, tiny_checkpoint, Arms};
 
 /// The shipped deploy config with the arms at `sims` (or anywhere for `--robot sim`), cameras
 /// replayed from `replay`, and calibration matching the replayed frames.
@@ -139,7 +90,7 @@ fn sim() -> SimController {
 }
 
 fn spawn_deploy(config: &Path, ckpt: &Path, extra: &[&str]) -> Child {
-    bin(env!("CARGO_BIN_EXE_fram-deploy"))
+    bin("fram-deploy")
         .arg("--config")
         .arg(config)
         .arg("--checkpoint")
@@ -219,7 +170,7 @@ fn a_tiny_checkpoint_drives_both_simulated_arms_within_the_limits() {
     let tmp = tempfile::tempdir().expect("tmp");
     let replay = tmp.path().join("cams.mcap");
     write_camera_recording(&replay, 6.0, 320, 240);
-    let ckpt = tiny_checkpoint(tmp.path());
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::DualUr);
     let cfg = deploy_config(tmp.path(), &replay, None);
     let session = tmp.path().join("session.mcap");
     let session_arg = session.display().to_string();
@@ -302,15 +253,13 @@ fn a_tiny_checkpoint_drives_both_simulated_arms_within_the_limits() {
         .replace("image_size = 224", "image_size = 64");
     let layout = tmp.path().join("layout.toml");
     std::fs::write(&layout, layout_text).expect("layout");
-    let (ok, text) = output(
-        bin(env!("CARGO_BIN_EXE_fram-label"))
-            .arg("mcap")
-            .arg(&session)
-            .arg("--layout")
-            .arg(&layout)
-            .arg("--out")
-            .arg(tmp.path().join("labels")),
-    );
+    let (ok, text) = run(bin("fram-label")
+        .arg("mcap")
+        .arg(&session)
+        .arg("--layout")
+        .arg(&layout)
+        .arg("--out")
+        .arg(tmp.path().join("labels")));
     assert!(ok, "{text}");
 }
 
@@ -328,7 +277,7 @@ fn rig(secs: f64) -> Rig {
     let tmp = tempfile::tempdir().expect("tmp");
     let replay = tmp.path().join("cams.mcap");
     write_camera_recording(&replay, secs, 320, 240);
-    let ckpt = tiny_checkpoint(tmp.path());
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::DualUr);
     let (left, right) = (sim(), sim());
     let cfg = deploy_config(tmp.path(), &replay, Some(&[&left, &right]));
     Rig {
@@ -448,7 +397,7 @@ fn a_dry_run_sends_no_motion() {
 fn sim_controller_serves_rtde_until_ctrl_c() {
     use std::io::BufRead;
     let _turn = turn();
-    let mut child = bin(env!("CARGO_BIN_EXE_fram-deploy"))
+    let mut child = bin("fram-deploy")
         .args([
             "sim-controller",
             "--port",

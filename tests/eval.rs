@@ -1,49 +1,15 @@
 //! `fram-eval` end to end in the real LIBERO simulator (the venv of `scripts/setup-sim.sh`):
 //! a short episode with a tiny random checkpoint, resume, replay of the fixture demos, and a worker
 //! that is killed or hangs mid-episode.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
-use candle_core::{DType, Device};
-use candle_nn::VarMap;
-
-use fram::model::checkpoint::{self, CheckpointMeta, WeightSourceSpec};
-use fram::model::{Fram, FramConfig, Variant};
 use fram::sim::results::{read_log, EpisodeRecord, Outcome};
 
-fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5")
-}
+mod common;
+use common::{bin, fixture, tiny_checkpoint, Arms};
 
-/// A tiny FRAM with random weights and the toy text encoder, saved as `dir/tiny`.
-fn tiny_checkpoint(dir: &Path) -> PathBuf {
-    let cfg = FramConfig::tiny(Variant::Fram);
-    let vm = VarMap::new();
-    let vb = fram::model::init::seeded_var_builder(&vm, 1, DType::F32, &Device::Cpu);
-    Fram::new(&cfg, vb).expect("model");
-    let name = dir.join("tiny");
-    let meta = CheckpointMeta {
-        format: checkpoint::FORMAT.into(),
-        normalization: Some(fram::data::normalize::Normalization::identity(
-            cfg.action_dim,
-            cfg.state_dim,
-        )),
-        images: None,
-        model: cfg,
-        text_weights: WeightSourceSpec::random(0),
-        info: Default::default(),
-    };
-    checkpoint::save(&vm, &meta, &name).expect("save");
-    name
-}
-
-fn eval_bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_fram-eval"));
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
-}
-
+/// Runs `fram-eval`, which must succeed; its output.
 fn run(c: &mut Command) -> Output {
     let out = c.output().expect("run fram-eval");
     if !out.status.success() {
@@ -65,7 +31,7 @@ fn records(out: &Path) -> Vec<EpisodeRecord> {
 
 /// Short episodes (16 policy steps after 4 settle steps) of LIBERO-Spatial task 0.
 fn episodes_cmd(ckpt: &Path, out: &Path, episodes: usize, extra: &[&str]) -> Command {
-    let mut c = eval_bin();
+    let mut c = bin("fram-eval");
     c.arg("--checkpoint")
         .arg(ckpt)
         .args(["--suite", "libero_spatial", "--tasks", "0", "--episodes"])
@@ -85,7 +51,7 @@ fn short_episode(ckpt: &Path, out: &Path, extra: &[&str]) -> Output {
 #[test]
 fn a_real_episode_is_recorded_summarised_and_skipped_on_rerun() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let ckpt = tiny_checkpoint(tmp.path());
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::Libero);
     let out = tmp.path().join("eval");
     let first = short_episode(&ckpt, &out, &["--video", "1"]);
     let recs = records(&out);
@@ -145,7 +111,7 @@ fn a_real_episode_is_recorded_summarised_and_skipped_on_rerun() {
 
 #[test]
 fn replaying_the_fixture_demos_reaches_success() {
-    let out = run(eval_bin()
+    let out = run(bin("fram-eval")
         .arg("replay")
         .arg("--demos")
         .arg(fixture())
@@ -171,7 +137,7 @@ fn replaying_the_fixture_demos_reaches_success() {
 fn replay_out_writes_a_rerendered_libero_file() {
     let tmp = tempfile::tempdir().expect("tmp");
     let dst = tmp.path().join("replayed.hdf5");
-    run(eval_bin()
+    run(bin("fram-eval")
         .arg("replay")
         .arg("--demos")
         .arg(fixture())
@@ -212,7 +178,7 @@ fn replay_out_writes_a_rerendered_libero_file() {
 #[test]
 fn a_killed_or_hung_worker_is_restarted_and_the_episode_retried() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let ckpt = tiny_checkpoint(tmp.path());
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::Libero);
     // The hang is detected after --worker-timeout (STEP requests); resets keep a longer limit.
     for (fault, timeout) in [("kill-worker", "300"), ("hang-worker", "15")] {
         let out = tmp.path().join(fault);
@@ -245,7 +211,7 @@ fn a_killed_or_hung_worker_is_restarted_and_the_episode_retried() {
 #[test]
 fn shards_split_the_episodes_and_merge_joins_them() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let ckpt = tiny_checkpoint(tmp.path());
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::Libero);
     let mut dirs = Vec::new();
     for shard in ["0/2", "1/2"] {
         let out = tmp.path().join(format!("shard{}", &shard[..1]));
@@ -256,7 +222,7 @@ fn shards_split_the_episodes_and_merge_joins_them() {
     }
     assert_ne!(dirs[0].1, dirs[1].1, "the shards are disjoint");
     let merged = tmp.path().join("merged");
-    let o = run(eval_bin()
+    let o = run(bin("fram-eval")
         .arg("merge")
         .arg(&dirs[0].0)
         .arg(&dirs[1].0)
@@ -270,7 +236,7 @@ fn shards_split_the_episodes_and_merge_joins_them() {
     // A different checkpoint cannot be resumed into a directory of another run.
     let other = tmp.path().join("other");
     std::fs::create_dir_all(&other).expect("dir");
-    let ckpt2 = tiny_checkpoint(&other);
+    let ckpt2 = tiny_checkpoint(&other, Arms::Libero);
     let o = episodes_cmd(&ckpt2, &dirs[0].0, 2, &["--shard", "0/2"])
         .output()
         .expect("run");
@@ -287,9 +253,9 @@ fn shards_split_the_episodes_and_merge_joins_them() {
 #[test]
 fn libero_plus_runs_what_its_assets_allow_and_reports_the_rest_unavailable() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let ckpt = tiny_checkpoint(tmp.path());
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::Libero);
     let out = tmp.path().join("plus");
-    let o = run(eval_bin()
+    let o = run(bin("fram-eval")
         .arg("--checkpoint")
         .arg(&ckpt)
         .args(["--suite", "plus", "--plus-suites", "libero_spatial"])
@@ -343,7 +309,7 @@ fn eval_worker_and_replay_writer_give_the_model_identical_inputs_for_one_state()
     const S: usize = 64;
     let tmp = tempfile::tempdir().expect("tmp");
     let dst = tmp.path().join("replayed.hdf5");
-    run(eval_bin()
+    run(bin("fram-eval")
         .arg("replay")
         .arg("--demos")
         .arg(fixture())

@@ -6,13 +6,14 @@ use nalgebra::Vector3;
 use serde_json::Value;
 
 use fram::data::libero::LiberoFile;
+use fram::geometry::layout::POINT_DIM;
 use fram::label::job::track_from_poses;
-use fram::label::{label_demo, LabelConfig, RobotNames, Scene, POINT_DIM};
+use fram::label::{label_demo, LabelConfig, RobotNames, Scene};
+
+mod common;
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/libero")
-        .join(name)
+    common::root().join("tests/fixtures/libero").join(name)
 }
 
 fn reference() -> Value {

@@ -7,23 +7,9 @@ use std::process::Command;
 use fram::data::dataset::{Dataset, Expect};
 use fram::model::FramConfig;
 
-#[path = "common/norm.rs"]
-mod norm;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn bin(name: &str) -> Command {
-    let exe = match name {
-        "fram-label" => env!("CARGO_BIN_EXE_fram-label"),
-        "fram-train" => env!("CARGO_BIN_EXE_fram-train"),
-        _ => panic!("{name}"),
-    };
-    let mut c = Command::new(exe);
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
-}
+mod common;
+use common::norm;
+use common::{bin, root};
 
 fn ok(c: &mut Command) -> String {
     let o = c.output().expect("runs");

@@ -7,9 +7,8 @@ use std::process::Command;
 use fram::label::job::{label_file, JobSettings};
 use fram::train::config::ConfigFile;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
+use common::{fixture, root};
 
 /// A temp dir with a copy of the fixture and its labels beside it, and a tiny config using it.
 fn setup(extra: &str) -> (tempfile::TempDir, PathBuf) {
@@ -17,11 +16,7 @@ fn setup(extra: &str) -> (tempfile::TempDir, PathBuf) {
     let data = tmp.path().join("data");
     std::fs::create_dir_all(&data).expect("mkdir");
     let demo = data.join("libero_spatial_task0_demo.hdf5");
-    std::fs::copy(
-        root().join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5"),
-        &demo,
-    )
-    .expect("copy");
+    std::fs::copy(fixture(), &demo).expect("copy");
     label_file(&demo, &data, &JobSettings::default(), &|| {}).expect("labels");
     let base = std::fs::read_to_string(root().join("configs/tiny.toml")).expect("tiny.toml");
     // Drop the [data] section of tiny.toml and point at the copy.
@@ -32,12 +27,8 @@ fn setup(extra: &str) -> (tempfile::TempDir, PathBuf) {
     (tmp, path)
 }
 
-/// The binary under test. HDF5 opens files without close-on-exec, so a child forked by another
-/// test thread while this process holds a file open inherits its lock: children do not lock.
 fn fram_train() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_fram-train"));
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
+    common::bin("fram-train")
 }
 
 fn train(config: &Path, run: &Path, args: &[&str]) -> (bool, String) {

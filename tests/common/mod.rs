@@ -1,0 +1,85 @@
+//! What the end-to-end tests share: paths, running the binaries, and a tiny checkpoint.
+//! Each `tests/*.rs` is its own crate and uses a part of this, hence `dead_code` is allowed.
+#![allow(dead_code)]
+
+pub mod cameras;
+pub mod norm;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The bundled real-simulator LIBERO demo file.
+pub fn fixture() -> PathBuf {
+    root().join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5")
+}
+
+/// One of the package's binaries (`fram-label`, `fram-train`, `fram-eval`, `fram-deploy`).
+/// HDF5 opens files without close-on-exec, so a child forked by another test thread while this
+/// process holds a file open inherits its lock: children do not take HDF5 file locks.
+pub fn bin(name: &str) -> Command {
+    let exe = match name {
+        "fram-label" => env!("CARGO_BIN_EXE_fram-label"),
+        "fram-train" => env!("CARGO_BIN_EXE_fram-train"),
+        "fram-eval" => env!("CARGO_BIN_EXE_fram-eval"),
+        "fram-deploy" => env!("CARGO_BIN_EXE_fram-deploy"),
+        other => panic!("no binary {other}"),
+    };
+    let mut c = Command::new(exe);
+    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
+    c
+}
+
+/// Runs `cmd` to the end: whether it succeeded, and its stdout followed by its stderr.
+pub fn run(cmd: &mut Command) -> (bool, String) {
+    let out = cmd.output().expect("the binary runs");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}
+
+/// The robot a tiny checkpoint is shaped for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arms {
+    /// LIBERO's Panda: agentview and eye-in-hand views, 10-D state, 7-D actions.
+    Libero,
+    /// The dual UR5e: two wrist views, 20-D state, 14-D actions.
+    DualUr,
+}
+
+/// A tiny untrained checkpoint (`configs/tiny.toml`'s model, identity normalisation) made by
+/// `fram-train init`, shaped for `arms`; returns its name (`dir/tiny` or `dir/tiny_dual`).
+pub fn tiny_checkpoint(dir: &Path, arms: Arms) -> PathBuf {
+    let tiny = std::fs::read_to_string(root().join("configs/tiny.toml")).expect("tiny.toml");
+    let mut model = tiny.split("\n[data]").next().expect("text").to_string();
+    let stem = match arms {
+        Arms::Libero => "tiny",
+        Arms::DualUr => {
+            model = model
+                .replace(
+                    "views = [\"agentview\", \"eye_in_hand\"]",
+                    "views = [\"left_wrist\", \"right_wrist\"]",
+                )
+                .replace("state_dim = 10 ", "state_dim = 20 ")
+                .replace("action_dim = 7 ", "action_dim = 14 ");
+            "tiny_dual"
+        }
+    };
+    let cfg = dir.join(format!("{stem}.toml"));
+    std::fs::write(&cfg, format!("{model}\n[data]\ndemos = [\"unused\"]\n")).expect("config");
+    let name = dir.join(stem);
+    let (ok, text) = run(bin("fram-train")
+        .args(["init", "--identity-normalization", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&name));
+    assert!(ok, "{text}");
+    name
+}
