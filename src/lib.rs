@@ -1,20 +1,24 @@
 //! fram: FRAM (Future Representation Action Model) — trajectory labels, model, training,
 //! evaluation and deployment.
 //!
-//! | module | owns |
-//! |---|---|
-//! | [`geometry`] | rotations, cameras and projection, MJCF frame chains |
-//! | [`label`] | the §III-C label generator and the `fram-label` job |
-//! | [`data`] | LIBERO HDF5 reader, the label file |
-//! | [`model`] | the FRAM network, checkpoints, weights |
-//! | [`policy`] | inference runtime shared by fram-eval and fram-deploy |
-//! | [`robot`] | fram-deploy: RTDE, the servo program, grippers, cameras, the controller simulator |
-//! | [`train`] | fram-train: config, optimiser, loop |
-//! | [`sim`] | fram-eval: LIBERO simulator bridge, evaluation, replay |
-//! | [`viz`] | pictures of labels and predictions |
-//! | [`util`] | atomic file replacement and the temporaries of killed runs |
+//! | module | owns | uses |
+//! |---|---|---|
+//! | [`util`] | atomic whole-file writes and the temporaries of killed runs; the seeded RNG | — |
+//! | [`geometry`] | rotations, cameras and projection, MJCF frame chains, UR5e kinematics, the label-point and state layouts | — |
+//! | [`viz`] | pictures of labels and predictions | util |
+//! | [`data`] | LIBERO HDF5 and MCAP readers and writers, robot demo files, the label file, input collection and naming, the training dataset | geometry, util |
+//! | [`model`] | the FRAM network and its CPU kernels, checkpoints, hub weights | data (the normalisation a checkpoint carries), geometry, util |
+//! | [`label`] | the §III-C label generator and the `fram-label libero` job | data, geometry, viz, util |
+//! | [`ingest`] | recordings (MCAP) → robot demo files + labels: the `fram-label mcap` job | label, data, geometry |
+//! | [`policy`] | inference runtime shared by fram-eval and fram-deploy | model, data, util |
+//! | [`train`] | fram-train: config, optimiser, loop, device check | model, data, label, policy, viz, util |
+//! | [`sim`] | fram-eval: LIBERO simulator bridge, evaluation, replay, demo collection | policy, data, geometry, viz, util |
+//! | [`robot`] | fram-deploy: RTDE, the servo program, grippers, cameras, the controller simulator | policy, ingest, data, geometry, util |
+//!
+//! The binaries in `src/bin/` parse arguments and wire these together.
 pub mod data;
 pub mod geometry;
+pub mod ingest;
 pub mod label;
 pub mod model;
 pub mod policy;

@@ -10,8 +10,8 @@ use fram::data::labels_file::{staleness, LabelReader};
 use fram::data::libero::LiberoFile;
 use fram::data::recording_layout::Layout;
 use fram::geometry::Validity;
+use fram::ingest::mcap;
 use fram::label::job::{self, JobSettings};
-use fram::label::mcap_job;
 use fram::label::{preview, LabelConfig};
 
 #[derive(Parser)]
@@ -238,12 +238,12 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
 }
 
 fn run_mcap(a: McapArgs) -> Result<ExitCode> {
-    let settings = mcap_job::McapSettings {
+    let settings = mcap::McapSettings {
         cfg: a.gen.config()?,
         previews: a.gen.preview,
     };
     let (layout, arms) = Layout::load(&a.layout)?;
-    let inputs = mcap_job::collect_recordings(&a.inputs, &a.out)?;
+    let inputs = mcap::collect_recordings(&a.inputs, &a.out)?;
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template(
@@ -258,15 +258,15 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let progress = |stage: mcap_job::Stage, done: u64, total: u64| {
+        let progress = |stage: mcap::Stage, done: u64, total: u64| {
             bar.set_length(total);
             bar.set_position(done);
             bar.set_message(match stage {
-                mcap_job::Stage::Scan => format!("messages of {name}"),
-                mcap_job::Stage::Images => format!("images of {name}"),
+                mcap::Stage::Scan => format!("messages of {name}"),
+                mcap::Stage::Images => format!("images of {name}"),
             });
         };
-        match mcap_job::label_recording(
+        match mcap::label_recording(
             input, &a.layout, &layout, &arms, &a.out, &settings, &progress,
         ) {
             Ok(s) => {

@@ -75,7 +75,7 @@ pub fn compress_frame(img: &image::RgbImage) -> CompressedFrame {
 const DEFLATE_LEVEL: u32 = 1;
 
 /// FNV-1a 64 over the little-endian bytes of `actions` then `joint_states` (both row-major): the
-/// per-demo hash whose combination (as [`crate::label::job::file_pose_hash`] (through [`crate::data::files::combine_hashes`]) combines LIBERO's)
+/// per-demo hash whose combination (by [`crate::data::files::combine_hashes`], as for LIBERO files)
 /// is a robot label file's `source_pose_hash`.
 pub fn demo_hash(actions: &[f64], joint_states: &[f64]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;

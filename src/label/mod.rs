@@ -10,12 +10,10 @@
 //! A point is valid when its origin and its three axis tips are in front of the camera (d > d_min)
 //! and within the off-axis limit; invalid points keep their computed values.
 pub mod job;
-pub mod mcap_job;
 pub mod preview;
 pub mod scene;
 pub mod spline;
 pub mod subtask;
-pub mod ur_track;
 
 use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;

@@ -1,7 +1,7 @@
 //! From policy chunks to a controller-rate target stream, and the safety rules around it.
 //!
 //! A chunk is H per-step actions per arm, each `[Δp (3), Δr (3), gripper]` in the arm's base frame
-//! exactly as the training data defines them (`label::ur_track::arm_actions`): the TCP moves by
+//! exactly as the training data defines them (`ingest::ur_track::arm_actions`): the TCP moves by
 //! Δp and the flange orientation turns as R_{t+1} = exp(Δr) R_t, one step per data frame (30 Hz).
 //! [`plan_chunk`] anchors the chunk at the TCP pose observed when its images were taken and
 //! integrates it into absolute targets, clamping every step to the step limits and the workspace
@@ -397,14 +397,14 @@ mod tests {
                 )
             })
             .collect();
-        let track = crate::label::ur_track::flange_track(
+        let track = crate::ingest::ur_track::flange_track(
             &Isometry3::identity(),
             &flanges,
             &offset,
             &[false; 17],
             0.085,
         );
-        let acts = crate::label::ur_track::arm_actions(&track, &Isometry3::identity());
+        let acts = crate::ingest::ur_track::arm_actions(&track, &Isometry3::identity());
         let flat: Vec<f32> = acts[..16].iter().flatten().map(|x| *x as f32).collect();
         let tcp0 = flanges[0] * offset;
         let (plan, clamps) = plan_chunk(&tcp0, 0.0, 1.0 / 30.0, &flat, &offset, &limits());

@@ -5,9 +5,9 @@
 //! EE-delta actions with gripper commands.
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
-use super::EeTrack;
 use crate::geometry::rotation::to_axis_angle;
 use crate::geometry::Ur5e;
+use crate::label::EeTrack;
 
 /// Samples of one signal: (time ns, value), in time order.
 pub type Series<T> = [(i64, T)];

@@ -33,8 +33,8 @@ use crate::geometry::camera::Lens;
 use crate::geometry::distortion::CameraModel;
 use crate::geometry::ur5e::UR_JOINTS;
 use crate::geometry::Ur5e;
+use crate::ingest::ur_track::{self, held, joints_at, nearest_at, pose_at, segments, Pick};
 use crate::label::job::JobError;
-use crate::label::ur_track::{self, held, joints_at, nearest_at, pose_at, segments, Pick};
 use crate::label::{label_demo, preview, LabelConfig, LabelError, Scene, ViewCamera, ViewMount};
 
 /// What can go wrong turning one recording into training data.
