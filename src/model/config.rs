@@ -172,11 +172,12 @@ impl FramConfig {
     /// Floats per trajectory point (u, v, d, 6-D orientation offset).
     pub const POINT_DIM: usize = crate::geometry::layout::POINT_DIM;
 
-    /// Reject inconsistent widths with a message naming the setting.
-    pub fn validate(&self) -> Result<(), String> {
-        let div = |a: usize, b: usize, what: &str| {
+    /// Reject inconsistent widths, naming the setting.
+    pub fn validate(&self) -> Result<(), InvalidConfig> {
+        let bad = |setting: &'static str, reason: String| Err(InvalidConfig { setting, reason });
+        let div = |a: usize, b: usize, setting: &'static str| {
             if b == 0 || a % b != 0 {
-                Err(format!("{what}: width {a} is not divisible by {b} heads"))
+                bad(setting, format!("width {a} is not divisible by {b} heads"))
             } else {
                 Ok(())
             }
@@ -194,29 +195,50 @@ impl FramConfig {
             "text.hidden_size/num_attention_heads",
         )?;
         if self.d_v != self.traj_width {
-            return Err(format!(
-                "traj_width ({}) must equal d_v ({}): image tokens enter the trajectory decoder as they are",
-                self.traj_width, self.d_v
-            ));
+            return bad(
+                "traj_width",
+                format!(
+                    "{} must equal d_v ({}): image tokens enter the trajectory decoder as they are",
+                    self.traj_width, self.d_v
+                ),
+            );
         }
         if self.views.is_empty() {
-            return Err("views: at least one view".into());
+            return bad("views", "at least one view".into());
         }
         if self.k < 3 {
-            return Err("k: at least 3 points (L_KP uses second differences)".into());
+            return bad(
+                "k",
+                "at least 3 points (L_KP uses second differences)".into(),
+            );
         }
         if self.image_size < 32 || self.image_size % 16 != 0 {
-            return Err(format!(
-                "image_size: {} must be a multiple of 16 and ≥ 32 (ResNet stride 16)",
-                self.image_size
-            ));
+            return bad(
+                "image_size",
+                format!(
+                    "{} must be a multiple of 16 and ≥ 32 (ResNet stride 16)",
+                    self.image_size
+                ),
+            );
         }
         if self.horizon == 0 || self.flow_steps == 0 || self.state_dim == 0 || self.action_dim == 0
         {
-            return Err("horizon, flow_steps, state_dim and action_dim must be ≥ 1".into());
+            return bad(
+                "horizon/flow_steps/state_dim/action_dim",
+                "each must be ≥ 1".into(),
+            );
         }
         Ok(())
     }
+}
+
+/// A [`FramConfig`] whose settings contradict each other: the setting (as named in the
+/// `[model]` table of a config file) and why.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{setting}: {reason}")]
+pub struct InvalidConfig {
+    pub setting: &'static str,
+    pub reason: String,
 }
 
 /// Where pretrained weights come from.
@@ -242,5 +264,29 @@ impl Default for Weights {
                 "main",
             )),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_contradictions_name_their_setting() {
+        for v in [Variant::Fram, Variant::MinusFeat, Variant::MinusTraj] {
+            assert_eq!(FramConfig::tiny(v).validate(), Ok(()));
+            assert_eq!(FramConfig::paper(v).validate(), Ok(()));
+        }
+        let mut c = FramConfig::tiny(Variant::Fram);
+        c.traj_heads += 1;
+        assert_eq!(c.validate().unwrap_err().setting, "traj_width/traj_heads");
+        let mut c = FramConfig::tiny(Variant::Fram);
+        c.k = 2;
+        let e = c.validate().unwrap_err();
+        assert_eq!(e.setting, "k");
+        assert!(e.to_string().starts_with("k: at least 3"), "{e}");
+        let mut c = FramConfig::tiny(Variant::Fram);
+        c.image_size = 40;
+        assert_eq!(c.validate().unwrap_err().setting, "image_size");
     }
 }

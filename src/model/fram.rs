@@ -385,7 +385,8 @@ pub struct Fram {
 impl Fram {
     /// Build the model; parameters are created in (or loaded from) `vb`.
     pub fn new(cfg: &FramConfig, vb: VarBuilder) -> Result<Self> {
-        cfg.validate().map_err(candle_core::Error::Msg)?;
+        cfg.validate()
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let v = cfg.views.len();
         let has_traj = cfg.variant.has_trajectory();
         let decoders = if has_traj {

@@ -186,7 +186,7 @@ impl ConfigFile {
             path: path.into(),
             message,
         };
-        f.model.validate().map_err(invalid)?;
+        f.model.validate().map_err(|e| invalid(e.to_string()))?;
         f.train.validate().map_err(invalid)?;
         Ok(f)
     }
