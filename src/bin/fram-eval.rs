@@ -13,11 +13,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use fram::policy::Policy;
 use fram::sim::collect::{self, CollectOptions, CollectProgress};
-use fram::sim::eval::{self, EvalSettings, Fault, LanguageSource, Progress, SUITES};
-use fram::sim::plus::{self, Classification, PLUS_IMAGE_SIZE, PLUS_SUITES};
+use fram::sim::eval::{self, EvalSettings, Fault, LanguageSource, Progress};
+use fram::sim::plus::{self, Classification, PLUS_IMAGE_SIZE};
 use fram::sim::replay::{self, ReplayOptions};
 use fram::sim::results::{self, EpisodeKey, EpisodeLog, EpisodeRecord, Outcome};
-use fram::sim::worker::{Flavour, Worker, WorkerSetup};
+use fram::sim::suite::Suite;
+use fram::sim::worker::{Flavour, WorkerSetup};
 
 #[derive(Parser)]
 #[command(
@@ -53,22 +54,6 @@ struct SimArgs {
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
-enum SuiteArg {
-    #[value(name = "libero_spatial")]
-    LiberoSpatial,
-    #[value(name = "libero_object")]
-    LiberoObject,
-    #[value(name = "libero_goal")]
-    LiberoGoal,
-    #[value(name = "libero_10")]
-    Libero10,
-    #[value(name = "libero_90")]
-    Libero90,
-    All,
-    Plus,
-}
-
-#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 enum FaultArg {
     KillWorker,
     HangWorker,
@@ -82,7 +67,7 @@ struct EvalArgs {
     /// Suite to evaluate; `all` = the four LIBERO suites of the paper (Spatial, Object, Goal, Long);
     /// `plus` = LIBERO-Plus.
     #[arg(long, value_enum, value_name = "SUITE")]
-    suite: Option<SuiteArg>,
+    suite: Option<Suite>,
     /// Only these task ids (comma-separated), e.g. 0,3.
     #[arg(long, value_delimiter = ',')]
     tasks: Option<Vec<usize>>,
@@ -160,7 +145,7 @@ enum Cmd {
     Collect {
         /// libero_spatial, libero_object, ... (tasks whose goal is one On/In predicate).
         #[arg(long, value_enum, value_name = "SUITE")]
-        suite: SuiteArg,
+        suite: Suite,
         /// Only these task ids (comma-separated; default all of the suite).
         #[arg(long, value_delimiter = ',')]
         tasks: Option<Vec<usize>>,
@@ -331,7 +316,7 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
     if a.episodes == 0 || a.episodes > 50 {
         bail!("--episodes must be 1..50 (LIBERO has 50 initial states per task)");
     }
-    let plus = suite == SuiteArg::Plus;
+    let plus = suite == Suite::Plus;
     let flavour = if plus { Flavour::Plus } else { Flavour::Libero };
     let setup = worker_setup(&a.sim, flavour, Some(a.out.join("workers")))?;
     let mut categories = HashMap::new();
@@ -351,71 +336,38 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
             }
         };
         eprintln!("listing LIBERO-Plus tasks…");
-        let mut w = Worker::spawn(&setup, 0)?;
-        let suites: Vec<&str> = match &a.plus_suites {
-            Some(list) => {
-                if let Some(bad) = list.iter().find(|s| !PLUS_SUITES.contains(&s.as_str())) {
-                    bail!(
-                        "--plus-suites: {bad:?} is not a LIBERO-Plus suite ({})",
-                        PLUS_SUITES.join(", ")
-                    );
-                }
-                list.iter().map(String::as_str).collect()
-            }
-            None => PLUS_SUITES.to_vec(),
-        };
-        let tasks = w.list_tasks(&suites)?;
-        w.close();
-        let tasks: Vec<_> = match &a.tasks {
-            Some(ids) => tasks
-                .into_iter()
-                .filter(|t| ids.contains(&t.task_id))
-                .collect(),
-            None => tasks,
-        };
-        let e = plus::episodes(&tasks, classes.as_ref())?;
+        let e = plus::list_episodes(
+            &setup,
+            a.plus_suites.as_deref(),
+            a.tasks.as_deref(),
+            classes.as_ref(),
+        )?;
         categories = e.categories;
         instructions = e.instructions;
         task_names = e.names;
         e.keys
     } else {
-        let suites: Vec<String> = match suite {
-            SuiteArg::All => SUITES[..4].iter().map(|s| s.0.to_string()).collect(),
-            SuiteArg::LiberoSpatial => vec!["libero_spatial".into()],
-            SuiteArg::LiberoObject => vec!["libero_object".into()],
-            SuiteArg::LiberoGoal => vec!["libero_goal".into()],
-            SuiteArg::Libero10 => vec!["libero_10".into()],
-            SuiteArg::Libero90 => vec!["libero_90".into()],
-            SuiteArg::Plus => Vec::new(),
-        };
+        let suites: Vec<String> = suite
+            .libero_suites()
+            .into_iter()
+            .map(String::from)
+            .collect();
         eval::episode_list(&suites, a.tasks.as_deref(), a.episodes).map_err(anyhow::Error::msg)?
     };
     if let Some(s) = &a.shard {
         let (i, n) = results::parse_shard(s).map_err(anyhow::Error::msg)?;
         episodes = results::shard(&episodes, i, n);
     }
-    // A checkpoint is identified by its file contents' size and modification time plus its
-    // description; the protocol settings must match too, or results would mix.
-    let (weights, json) = fram::model::checkpoint::paths(&ckpt);
-    let stamp = |p: &Path| -> Result<String> {
-        let m = std::fs::metadata(p).with_context(|| format!("checkpoint file {}", p.display()))?;
-        let mtime = m
-            .modified()
-            .ok()
-            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-            .map_or(0, |d| d.as_secs());
-        Ok(format!("{} bytes, mtime {mtime}", m.len()))
-    };
-    let run = serde_json::json!({
-        "checkpoint": std::fs::canonicalize(&weights).unwrap_or(weights.clone()),
-        "checkpoint_weights": stamp(&weights)?,
-        "checkpoint_json": std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?,
-        "benchmark": if plus { "libero-plus" } else { "libero" },
-        "plus_classification": classification_source,
-        "settle_steps": a.settle_steps,
-        "max_steps": a.max_steps,
-        "seed": a.seed,
-    });
+    // Results of another checkpoint or protocol must not mix with these.
+    let run = results::RunIdentity {
+        checkpoint: &ckpt,
+        benchmark: if plus { "libero-plus" } else { "libero" },
+        plus_classification: classification_source,
+        settle_steps: a.settle_steps,
+        max_steps: a.max_steps,
+        seed: a.seed,
+    }
+    .to_json()?;
     results::ensure_same_run(&a.out, &run)?;
     let (log, done) = EpisodeLog::open(&a.out)
         .with_context(|| format!("opening {}", a.out.join("episodes.jsonl").display()))?;
@@ -623,18 +575,11 @@ fn replay_cmd(demos: &Path, opts: ReplayOptions, json: bool, sim: &SimArgs) -> R
 }
 
 /// The single LIBERO suite of a `--suite` value (not `all` or `plus`).
-fn suite_name(s: SuiteArg) -> Result<String> {
-    Ok(match s {
-        SuiteArg::LiberoSpatial => "libero_spatial",
-        SuiteArg::LiberoObject => "libero_object",
-        SuiteArg::LiberoGoal => "libero_goal",
-        SuiteArg::Libero10 => "libero_10",
-        SuiteArg::Libero90 => "libero_90",
-        SuiteArg::All | SuiteArg::Plus => {
-            bail!("collect needs one LIBERO suite (libero_spatial, libero_object, libero_goal, libero_10, libero_90)")
-        }
+fn suite_name(s: Suite) -> Result<String> {
+    match s.single() {
+        Some(name) => Ok(name.to_owned()),
+        None => bail!("collect needs one LIBERO suite (libero_spatial, libero_object, libero_goal, libero_10, libero_90)"),
     }
-    .to_owned())
 }
 
 struct CollectBar {

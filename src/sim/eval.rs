@@ -17,14 +17,7 @@ use super::video::{Overlay, VideoFrame, VideoWriter};
 use super::worker::{camera_for_view, Obs, Render, SimError, TaskInfo, Worker, WorkerSetup};
 use crate::policy::{Policy, PolicyError, PolicyObservation, PolicyOutput};
 
-/// The official LIBERO suites and their task counts.
-pub const SUITES: [(&str, usize); 5] = [
-    ("libero_spatial", 10),
-    ("libero_object", 10),
-    ("libero_goal", 10),
-    ("libero_10", 10),
-    ("libero_90", 90),
-];
+use super::suite::SUITES;
 
 /// The paper's step limits (policy steps after settling): 330 Spatial, 330 Object, 350 Goal,
 /// 570 Long; LIBERO-90 uses 400 (as OpenVLA's evaluation).

@@ -7,5 +7,6 @@ pub mod plus;
 pub mod protocol;
 pub mod replay;
 pub mod results;
+pub mod suite;
 pub mod video;
 pub mod worker;

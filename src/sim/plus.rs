@@ -46,6 +46,10 @@ pub enum PlusError {
     Format { path: PathBuf, reason: String },
     #[error("{0}")]
     Tasks(String),
+    #[error("--plus-suites: {0:?} is not a LIBERO-Plus suite ({list})", list = PLUS_SUITES.join(", "))]
+    UnknownSuite(String),
+    #[error("listing LIBERO-Plus tasks: {0}")]
+    Worker(#[from] crate::sim::worker::SimError),
 }
 
 /// One LIBERO-Plus task as the worker's LIST reports it.
@@ -160,6 +164,34 @@ pub struct PlusEpisodes {
     pub categories: PerTask,
     pub instructions: PerTask,
     pub names: PerTask,
+}
+
+/// The episodes of a LIBERO-Plus run from the simulator: the tasks of `suites` (all of
+/// [`PLUS_SUITES`] when `None`) as one worker lists them, only `task_ids` when given, with their
+/// categories as [`episodes`] gives them.
+pub fn list_episodes(
+    setup: &crate::sim::worker::WorkerSetup,
+    suites: Option<&[String]>,
+    task_ids: Option<&[usize]>,
+    classes: Option<&Classification>,
+) -> Result<PlusEpisodes, PlusError> {
+    let suites: Vec<&str> = match suites {
+        Some(list) => {
+            if let Some(bad) = list.iter().find(|s| !PLUS_SUITES.contains(&s.as_str())) {
+                return Err(PlusError::UnknownSuite(bad.clone()));
+            }
+            list.iter().map(String::as_str).collect()
+        }
+        None => PLUS_SUITES.to_vec(),
+    };
+    let mut w = crate::sim::worker::Worker::spawn(setup, 0)?;
+    let tasks = w.list_tasks(&suites);
+    w.close();
+    let mut tasks = tasks?;
+    if let Some(ids) = task_ids {
+        tasks.retain(|t| ids.contains(&t.task_id));
+    }
+    episodes(&tasks, classes)
 }
 
 /// The episodes of a LIBERO-Plus run. Categories come from the official classification file when
