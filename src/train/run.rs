@@ -386,181 +386,202 @@ fn scalar(t: &Tensor) -> Result<f64, TrainError> {
 }
 
 /// Train according to `cfg`. `stop` ends the run cleanly (checkpoint written) when set.
-pub fn run(
-    cfg: &ConfigFile,
-    opts: &RunOptions,
-    stop: &AtomicBool,
-    on_progress: &mut dyn FnMut(&Progress),
-) -> Result<RunSummary, TrainError> {
-    let run_dir = &opts.run_dir;
-    let last = run_dir.join("checkpoints/last");
-    if !opts.resume && last.exists() {
-        return Err(TrainError::Invalid(format!(
-            "{} already holds a run: pass --resume to continue it or choose another --run-dir",
-            run_dir.display()
-        )));
+/// A batch from the loader thread: its step, its epoch, the data and the samples it holds.
+type Loaded = Result<(u64, u64, BatchData, Vec<SampleRef>), DatasetError>;
+
+/// Time and samples since the last metrics line.
+struct Window {
+    start: Instant,
+    samples: usize,
+    /// Seconds in data, forward, backward and optimiser.
+    phases: [f64; 4],
+}
+
+impl Window {
+    fn new() -> Self {
+        Self {
+            start: Instant::now(),
+            samples: 0,
+            phases: [0.0; 4],
+        }
     }
-    if opts.resume && !last.exists() {
-        return Err(TrainError::Invalid(format!(
-            "--resume: {} has no checkpoint to resume from",
-            run_dir.display()
-        )));
-    }
-    std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
-    let ckpt_dir = run_dir.join("checkpoints");
-    let removed_temporaries =
-        crate::util::fs::remove_stale_in(&ckpt_dir, checkpoint_temp_pid).map_err(io(&ckpt_dir))?;
-    let m = &cfg.model;
-    let tc = &cfg.train;
-    let dev = &opts.device;
-    let ds = Dataset::open(
-        &cfg.data.demos,
-        cfg.data.labels.as_deref(),
-        &Expect {
-            k: m.k,
-            horizon: m.horizon,
-            views: &m.views,
-            action_dim: m.action_dim,
-            state_dim: m.state_dim,
-        },
-        tc.val_episodes_per_task,
-    )?;
-    let (model, varmap, text) = build_from_file(m, &cfg.weights, tc.seed, dev)?;
-    // bf16 autocast on CUDA: f32 master weights, bf16 activations, f32 losses and gradients.
-    let model = match (dev.is_cuda(), tc.mixed_precision) {
-        (true, crate::train::config::Precision::Bf16) => model.with_compute_dtype(DType::BF16)?,
-        _ => model,
-    };
-    let vars = trainable_vars(&varmap);
-    let mut opt = Adam::new(
-        crate::train::optim::backbone_groups(&vars, tc.backbone_lr, tc.lr),
-        AdamConfig::default(),
-    )?;
-    let mut ema = Ema::new(&vars, tc.ema_decay)?;
-    let mut best_val: Option<f64> = None;
-    let mut step = 0u64;
-    if opts.resume {
-        let st = restore(run_dir, &varmap, &mut opt, &mut ema)?;
-        if st.config.model != cfg.model || st.config.train != cfg.train {
+}
+
+/// What one optimisation step measured: the loss terms (total first) and the gradient norm.
+struct StepReport {
+    losses: Vec<(&'static str, f64)>,
+    grad_norm: f64,
+}
+
+/// One training run between its set-up ([`Trainer::new`], which resumes when asked) and its last
+/// checkpoint: [`Trainer::step`] (one optimisation step), [`Trainer::log`] (the metrics line),
+/// [`Trainer::validate`] (the EMA weights on the validation split) and [`Trainer::checkpoint`].
+struct Trainer<'a> {
+    cfg: &'a ConfigFile,
+    run_dir: &'a Path,
+    dev: &'a Device,
+    ds: Arc<Dataset>,
+    model: Fram,
+    varmap: VarMap,
+    text: TextEncoder,
+    vars: Vec<(String, Var)>,
+    opt: Adam,
+    ema: Ema,
+    weights: LossWeights,
+    norm: crate::data::normalize::Normalization,
+    native_size: Option<usize>,
+    metrics: std::fs::File,
+    metrics_path: PathBuf,
+    batches: std::sync::mpsc::Receiver<Loaded>,
+    loader: Option<std::thread::JoinHandle<()>>,
+    /// Optimisation steps done (the next step's index).
+    done: u64,
+    epoch: u64,
+    best_val: Option<f64>,
+    /// Steps of the planned run (all epochs), and where this invocation stops (`--steps`).
+    full: u64,
+    total: u64,
+    window: Window,
+}
+
+impl<'a> Trainer<'a> {
+    /// Checks the run directory (a fresh run must not overwrite one, `--resume` needs a
+    /// checkpoint), removes the temporaries of killed runs (returned), opens the data, builds
+    /// the model, optimiser and EMA (restored on resume), and starts the loader thread.
+    fn new(cfg: &'a ConfigFile, opts: &'a RunOptions) -> Result<(Self, Vec<PathBuf>), TrainError> {
+        let run_dir = &opts.run_dir;
+        let last = run_dir.join("checkpoints/last");
+        if !opts.resume && last.exists() {
             return Err(TrainError::Invalid(format!(
-                "--resume: the config differs from the one the run was started with (see {})",
-                run_dir.join("config.toml").display()
+                "{} already holds a run: pass --resume to continue it or choose another --run-dir",
+                run_dir.display()
             )));
         }
-        step = st.step;
-        best_val = st.best_val;
-    }
-    let metrics_path = run_dir.join("metrics.jsonl");
-    if opts.resume {
-        truncate_metrics(&metrics_path, step)?;
-    }
-    let resolved = toml::to_string(cfg).map_err(|e| TrainError::Invalid(e.to_string()))?;
-    std::fs::write(run_dir.join("config.toml"), resolved).map_err(io(run_dir))?;
-    let n_train = ds.train_samples().len() as u64;
-    let per_epoch = n_train.div_ceil(tc.batch_size as u64).max(1);
-    // The planned length of the run; `--steps` may stop it earlier (without the end-of-training
-    // validation and metrics line, so that a capped run and its resumption equal one long run).
-    let full = per_epoch * tc.epochs as u64;
-    let total = opts.max_steps.map_or(full, |s| s.min(full));
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .map_err(io(&metrics_path))?;
-    let weights = LossWeights {
-        kp: tc.lambda_kp,
-        ori: tc.lambda_ori,
-    };
-    let size = m.image_size;
-    let augment =
-        (tc.augment != crate::data::augment::AugmentConfig::none()).then_some(&tc.augment);
-
-    let norm = ds.normalization().clone();
-    let native_size = ds.native_image_size();
-    // Loader thread: prepares batches ahead of the model, in step order.
-    let ds = Arc::new(ds);
-    let (tx, rx) = std::sync::mpsc::sync_channel::<
-        Result<(u64, u64, BatchData, Vec<SampleRef>), DatasetError>,
-    >(tc.prefetch_batches.max(1));
-    let loader = {
-        let ds = Arc::clone(&ds);
-        let (seed, batch, aug) = (tc.seed, tc.batch_size, augment.copied());
-        std::thread::spawn(move || {
-            for s in step..total {
-                let (samples, epoch) = step_samples(&ds, seed, s, batch);
-                let r = ds
-                    .batch_normalized(
-                        &samples,
-                        size,
-                        aug.as_ref().map(|a| (a, seed ^ s.wrapping_mul(31))),
-                        0,
-                    )
-                    .map(|b| (s, epoch, b, samples));
-                if tx.send(r).is_err() {
-                    return;
-                }
-            }
-        })
-    };
-
-    let mut summary = RunSummary {
-        steps: step,
-        total_steps: total,
-        interrupted: false,
-        last_checkpoint: None,
-        first_loss: None,
-        last_loss: None,
-        removed_temporaries,
-    };
-    let (mut t_data, mut t_fwd, mut t_bwd, mut t_opt) = (0f64, 0f64, 0f64, 0f64);
-    let mut window_start = Instant::now();
-    let mut window_samples = 0usize;
-    let mut epoch = 0;
-    let save =
-        |step: u64, epoch: u64, best_val: Option<f64>, best: bool, opt: &Adam, ema: &mut Ema| {
-            let keep = tc.checkpoint_every > 0 && step % tc.checkpoint_every as u64 == 0;
-            save_checkpoint(
-                run_dir,
-                &mut Ckpt {
-                    cfg,
-                    varmap: &varmap,
-                    opt,
-                    ema,
-                    norm: &norm,
-                    native_size,
-                },
-                &TrainState {
-                    format: TRAIN_FORMAT.into(),
-                    step,
-                    epoch,
-                    seed: tc.seed,
-                    best_val,
-                    config: cfg.clone(),
-                },
-                best,
-                keep,
-            )
-        };
-    while step < total {
-        if stop.load(Ordering::SeqCst) {
-            summary.interrupted = true;
-            break;
+        if opts.resume && !last.exists() {
+            return Err(TrainError::Invalid(format!(
+                "--resume: {} has no checkpoint to resume from",
+                run_dir.display()
+            )));
         }
+        std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+        let ckpt_dir = run_dir.join("checkpoints");
+        let removed = crate::util::fs::remove_stale_in(&ckpt_dir, checkpoint_temp_pid)
+            .map_err(io(&ckpt_dir))?;
+        let m = &cfg.model;
+        let tc = &cfg.train;
+        let dev = &opts.device;
+        let ds = Dataset::open(
+            &cfg.data.demos,
+            cfg.data.labels.as_deref(),
+            &Expect {
+                k: m.k,
+                horizon: m.horizon,
+                views: &m.views,
+                action_dim: m.action_dim,
+                state_dim: m.state_dim,
+            },
+            tc.val_episodes_per_task,
+        )?;
+        let (model, varmap, text) = build_from_file(m, &cfg.weights, tc.seed, dev)?;
+        // bf16 autocast on CUDA: f32 master weights, bf16 activations, f32 losses and gradients.
+        let model = match (dev.is_cuda(), tc.mixed_precision) {
+            (true, crate::train::config::Precision::Bf16) => {
+                model.with_compute_dtype(DType::BF16)?
+            }
+            _ => model,
+        };
+        let vars = trainable_vars(&varmap);
+        let mut opt = Adam::new(
+            crate::train::optim::backbone_groups(&vars, tc.backbone_lr, tc.lr),
+            AdamConfig::default(),
+        )?;
+        let mut ema = Ema::new(&vars, tc.ema_decay)?;
+        let (mut done, mut best_val) = (0u64, None);
+        if opts.resume {
+            let st = restore(run_dir, &varmap, &mut opt, &mut ema)?;
+            if st.config.model != cfg.model || st.config.train != cfg.train {
+                return Err(TrainError::Invalid(format!(
+                    "--resume: the config differs from the one the run was started with (see {})",
+                    run_dir.join("config.toml").display()
+                )));
+            }
+            done = st.step;
+            best_val = st.best_val;
+        }
+        let metrics_path = run_dir.join("metrics.jsonl");
+        if opts.resume {
+            truncate_metrics(&metrics_path, done)?;
+        }
+        let resolved = toml::to_string(cfg).map_err(|e| TrainError::Invalid(e.to_string()))?;
+        std::fs::write(run_dir.join("config.toml"), resolved).map_err(io(run_dir))?;
+        let n_train = ds.train_samples().len() as u64;
+        let per_epoch = n_train.div_ceil(tc.batch_size as u64).max(1);
+        // The planned length of the run; `--steps` may stop it earlier (without the
+        // end-of-training validation and metrics line, so that a capped run and its resumption
+        // equal one long run).
+        let full = per_epoch * tc.epochs as u64;
+        let total = opts.max_steps.map_or(full, |s| s.min(full));
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .map_err(io(&metrics_path))?;
+        let norm = ds.normalization().clone();
+        let native_size = ds.native_image_size();
+        let ds = Arc::new(ds);
+        let (batches, loader) = spawn_loader(&ds, cfg, done, total);
+        let trainer = Trainer {
+            cfg,
+            run_dir,
+            dev,
+            ds,
+            model,
+            varmap,
+            text,
+            vars,
+            opt,
+            ema,
+            weights: LossWeights {
+                kp: tc.lambda_kp,
+                ori: tc.lambda_ori,
+            },
+            norm,
+            native_size,
+            metrics,
+            metrics_path,
+            batches,
+            loader: Some(loader),
+            done,
+            epoch: 0,
+            best_val,
+            full,
+            total,
+            window: Window::new(),
+        };
+        Ok((trainer, removed))
+    }
+
+    /// One optimisation step on the loader's next batch: loss (every term must be finite),
+    /// backward, clipped Adam (the gradient norm must be finite), EMA.
+    fn step(&mut self) -> Result<StepReport, TrainError> {
+        let tc = &self.cfg.train;
         let t0 = Instant::now();
-        let (s, ep, b, samples) = rx
+        let (s, epoch, b, samples) = self
+            .batches
             .recv()
             .map_err(|_| TrainError::Invalid("data loader stopped".into()))??;
-        debug_assert_eq!(s, step);
-        epoch = ep;
-        let instr: Vec<&str> = samples.iter().map(|x| ds.instruction(*x)).collect();
-        let x = to_tensors(&b, &instr, &text, dev)?;
-        let (a0, tau) = noise(tc.seed, step, b.batch, b.horizon, b.action_dim, dev)?;
+        debug_assert_eq!(s, self.done);
+        self.epoch = epoch;
+        let step = self.done;
+        let instr: Vec<&str> = samples.iter().map(|x| self.ds.instruction(*x)).collect();
+        let x = to_tensors(&b, &instr, &self.text, self.dev)?;
+        let (a0, tau) = noise(tc.seed, step, b.batch, b.horizon, b.action_dim, self.dev)?;
         let t1 = Instant::now();
-        let l = model.loss(
+        let l = self.model.loss(
             &x.obs(),
             &x.targets(),
             &FlowNoise { a0: &a0, tau: &tau },
-            &weights,
+            &self.weights,
             true,
         )?;
         let terms = [
@@ -570,7 +591,7 @@ pub fn run(
             ("kp", &l.kp),
             ("ori", &l.ori),
         ];
-        let mut values = Vec::with_capacity(terms.len());
+        let mut losses = Vec::with_capacity(terms.len());
         for (name, t) in terms {
             let v = scalar(t)?;
             if !v.is_finite() {
@@ -580,12 +601,12 @@ pub fn run(
                     value: v,
                 });
             }
-            values.push((name, v));
+            losses.push((name, v));
         }
         let t2 = Instant::now();
         let grads = l.total.backward()?;
         let t3 = Instant::now();
-        let stats = opt.step(&grads, Some(tc.grad_clip))?;
+        let stats = self.opt.step(&grads, Some(tc.grad_clip))?;
         if !stats.grad_norm.is_finite() {
             return Err(TrainError::NonFinite {
                 step,
@@ -593,95 +614,241 @@ pub fn run(
                 value: stats.grad_norm,
             });
         }
-        ema.update(&vars)?;
+        self.ema.update(&self.vars)?;
         let t4 = Instant::now();
-        t_data += (t1 - t0).as_secs_f64();
-        t_fwd += (t2 - t1).as_secs_f64();
-        t_bwd += (t3 - t2).as_secs_f64();
-        t_opt += (t4 - t3).as_secs_f64();
-        window_samples += b.batch;
-        step += 1;
-        let total_loss = values[0].1;
-        summary.first_loss.get_or_insert(total_loss);
-        summary.last_loss = Some(total_loss);
-        summary.steps = step;
-        on_progress(&Progress {
-            step,
-            total_steps: total,
-            epoch,
-            loss: total_loss,
-        });
-        if step % tc.metrics_every as u64 == 0 || step == full {
-            let secs = window_start.elapsed().as_secs_f64().max(1e-9);
-            let mut line = serde_json::Map::new();
-            line.insert("step".into(), step.into());
-            line.insert("split".into(), "train".into());
-            line.insert("epoch".into(), epoch.into());
-            for (n, v) in &values {
-                line.insert((*n).into(), serde_json::json!(v));
-            }
-            line.insert("grad_norm".into(), serde_json::json!(stats.grad_norm));
-            line.insert("lr".into(), serde_json::json!(tc.lr));
-            line.insert("backbone_lr".into(), serde_json::json!(tc.backbone_lr));
-            line.insert(
-                "samples_per_s".into(),
-                serde_json::json!(window_samples as f64 / secs),
-            );
-            let wall = (t_data + t_fwd + t_bwd + t_opt).max(1e-9);
-            for (n, t) in [
-                ("time_data", t_data),
-                ("time_forward", t_fwd),
-                ("time_backward", t_bwd),
-                ("time_optimizer", t_opt),
-            ] {
-                line.insert(n.into(), serde_json::json!(t / wall));
-            }
-            writeln!(metrics, "{}", serde_json::Value::Object(line)).map_err(io(&metrics_path))?;
-            metrics.flush().map_err(io(&metrics_path))?;
-            window_start = Instant::now();
-            window_samples = 0;
-            (t_data, t_fwd, t_bwd, t_opt) = (0.0, 0.0, 0.0, 0.0);
-        }
-        let mut is_best = false;
-        if tc.val_every > 0
-            && (step % tc.val_every as u64 == 0 || step == full)
-            && !ds.val_samples().is_empty()
+        for (acc, (a, b)) in
+            self.window
+                .phases
+                .iter_mut()
+                .zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4)])
         {
-            ema.swap(&vars)?;
-            let v = validate(&model, &ds, cfg, &text, dev, &weights);
-            ema.swap(&vars)?;
-            let (vl, line) = v?;
-            let mut line = line;
-            line.insert("step".into(), step.into());
-            line.insert("split".into(), "val".into());
-            writeln!(metrics, "{}", serde_json::Value::Object(line)).map_err(io(&metrics_path))?;
-            metrics.flush().map_err(io(&metrics_path))?;
-            if best_val.is_none_or(|b| vl < b) {
-                best_val = Some(vl);
-                is_best = true;
-            }
+            *acc += (b - a).as_secs_f64();
         }
-        let periodic = tc.checkpoint_every > 0 && step % tc.checkpoint_every as u64 == 0;
-        if step % tc.last_every as u64 == 0 || periodic || is_best || step == total {
-            summary.last_checkpoint = Some(save(step, epoch, best_val, is_best, &opt, &mut ema)?);
+        self.window.samples += b.batch;
+        self.done += 1;
+        Ok(StepReport {
+            losses,
+            grad_norm: stats.grad_norm,
+        })
+    }
+
+    /// Writes the train metrics line when one is due (every `metrics_every` steps and at the
+    /// end of the planned run), with the throughput and time shares since the last one.
+    fn log(&mut self, r: &StepReport) -> Result<(), TrainError> {
+        let tc = &self.cfg.train;
+        if self.done % tc.metrics_every as u64 != 0 && self.done != self.full {
+            return Ok(());
+        }
+        let w = &self.window;
+        let secs = w.start.elapsed().as_secs_f64().max(1e-9);
+        let mut line = serde_json::Map::new();
+        line.insert("step".into(), self.done.into());
+        line.insert("split".into(), "train".into());
+        line.insert("epoch".into(), self.epoch.into());
+        for (n, v) in &r.losses {
+            line.insert((*n).into(), serde_json::json!(v));
+        }
+        line.insert("grad_norm".into(), serde_json::json!(r.grad_norm));
+        line.insert("lr".into(), serde_json::json!(tc.lr));
+        line.insert("backbone_lr".into(), serde_json::json!(tc.backbone_lr));
+        line.insert(
+            "samples_per_s".into(),
+            serde_json::json!(w.samples as f64 / secs),
+        );
+        let wall = w.phases.iter().sum::<f64>().max(1e-9);
+        let names = [
+            "time_data",
+            "time_forward",
+            "time_backward",
+            "time_optimizer",
+        ];
+        for (n, t) in names.iter().zip(w.phases) {
+            line.insert((*n).into(), serde_json::json!(t / wall));
+        }
+        self.write_metrics(line)?;
+        self.window = Window::new();
+        Ok(())
+    }
+
+    /// Validates the EMA weights when a validation is due (every `val_every` steps and at the
+    /// end of the planned run, when there is a validation split), writes the val metrics line
+    /// and returns whether this is the best validation so far.
+    fn validate(&mut self) -> Result<bool, TrainError> {
+        let tc = &self.cfg.train;
+        let due =
+            tc.val_every > 0 && (self.done % tc.val_every as u64 == 0 || self.done == self.full);
+        if !due || self.ds.val_samples().is_empty() {
+            return Ok(false);
+        }
+        self.ema.swap(&self.vars)?;
+        let v = validation(
+            &self.model,
+            &self.ds,
+            self.cfg,
+            &self.text,
+            self.dev,
+            &self.weights,
+        );
+        self.ema.swap(&self.vars)?;
+        let (loss, mut line) = v?;
+        line.insert("step".into(), self.done.into());
+        line.insert("split".into(), "val".into());
+        self.write_metrics(line)?;
+        let best = self.best_val.is_none_or(|b| loss < b);
+        if best {
+            self.best_val = Some(loss);
+        }
+        Ok(best)
+    }
+
+    fn write_metrics(
+        &mut self,
+        line: serde_json::Map<String, serde_json::Value>,
+    ) -> Result<(), TrainError> {
+        let path = &self.metrics_path;
+        writeln!(self.metrics, "{}", serde_json::Value::Object(line)).map_err(io(path))?;
+        self.metrics.flush().map_err(io(path))
+    }
+
+    /// Whether a checkpoint is due after this step: every `last_every` and `checkpoint_every`
+    /// steps, at a new best validation and at the last step of this invocation.
+    fn checkpoint_due(&self, best: bool) -> bool {
+        let tc = &self.cfg.train;
+        let periodic = tc.checkpoint_every > 0 && self.done % tc.checkpoint_every as u64 == 0;
+        self.done % tc.last_every as u64 == 0 || periodic || best || self.done == self.total
+    }
+
+    /// Writes the checkpoint of the steps done, points `last` (and `best` when `best`) at it,
+    /// and keeps it past the next one when it is a `checkpoint_every` step.
+    fn checkpoint(&mut self, best: bool) -> Result<PathBuf, TrainError> {
+        let tc = &self.cfg.train;
+        let keep = tc.checkpoint_every > 0 && self.done % tc.checkpoint_every as u64 == 0;
+        save_checkpoint(
+            self.run_dir,
+            &mut Ckpt {
+                cfg: self.cfg,
+                varmap: &self.varmap,
+                opt: &self.opt,
+                ema: &mut self.ema,
+                norm: &self.norm,
+                native_size: self.native_size,
+            },
+            &TrainState {
+                format: TRAIN_FORMAT.into(),
+                step: self.done,
+                epoch: self.epoch,
+                seed: tc.seed,
+                best_val: self.best_val,
+                config: self.cfg.clone(),
+            },
+            best,
+            keep,
+        )
+    }
+}
+
+impl Drop for Trainer<'_> {
+    /// Ends the loader thread: with the receiver gone its next send fails and it returns.
+    fn drop(&mut self) {
+        let (_, closed) = std::sync::mpsc::sync_channel(1);
+        drop(std::mem::replace(&mut self.batches, closed));
+        if let Some(loader) = self.loader.take() {
+            let _ = loader.join();
         }
     }
+}
+
+/// The loader thread: prepares the batches of steps `from..to` ahead of the model, in step
+/// order, at most `prefetch_batches` ahead.
+fn spawn_loader(
+    ds: &Arc<Dataset>,
+    cfg: &ConfigFile,
+    from: u64,
+    to: u64,
+) -> (
+    std::sync::mpsc::Receiver<Loaded>,
+    std::thread::JoinHandle<()>,
+) {
+    let tc = &cfg.train;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Loaded>(tc.prefetch_batches.max(1));
+    let ds = Arc::clone(ds);
+    let size = cfg.model.image_size;
+    let augment = (tc.augment != crate::data::augment::AugmentConfig::none()).then_some(tc.augment);
+    let (seed, batch) = (tc.seed, tc.batch_size);
+    let handle = std::thread::spawn(move || {
+        for s in from..to {
+            let (samples, epoch) = step_samples(&ds, seed, s, batch);
+            let r = ds
+                .batch_normalized(
+                    &samples,
+                    size,
+                    augment.as_ref().map(|a| (a, seed ^ s.wrapping_mul(31))),
+                    0,
+                )
+                .map(|b| (s, epoch, b, samples));
+            if tx.send(r).is_err() {
+                return;
+            }
+        }
+    });
+    (rx, handle)
+}
+
+/// Trains `cfg` into `opts.run_dir` until the planned run or `--steps` is done or `stop` is
+/// set (then the steps done so far are checkpointed), reporting each step to `on_progress`.
+pub fn run(
+    cfg: &ConfigFile,
+    opts: &RunOptions,
+    stop: &AtomicBool,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<RunSummary, TrainError> {
+    let (mut t, removed_temporaries) = Trainer::new(cfg, opts)?;
+    let mut summary = RunSummary {
+        steps: t.done,
+        total_steps: t.total,
+        interrupted: false,
+        last_checkpoint: None,
+        first_loss: None,
+        last_loss: None,
+        removed_temporaries,
+    };
+    while t.done < t.total {
+        if stop.load(Ordering::SeqCst) {
+            summary.interrupted = true;
+            break;
+        }
+        let r = t.step()?;
+        let loss = r.losses[0].1;
+        summary.first_loss.get_or_insert(loss);
+        summary.last_loss = Some(loss);
+        summary.steps = t.done;
+        on_progress(&Progress {
+            step: t.done,
+            total_steps: t.total,
+            epoch: t.epoch,
+            loss,
+        });
+        t.log(&r)?;
+        let best = t.validate()?;
+        if t.checkpoint_due(best) {
+            summary.last_checkpoint = Some(t.checkpoint(best)?);
+        }
+    }
+    let step_dir = format!("step_{:08}", t.done);
     if summary.interrupted
         && summary
             .last_checkpoint
             .as_ref()
-            .is_none_or(|p| !p.ends_with(format!("step_{step:08}")))
+            .is_none_or(|p| !p.ends_with(&step_dir))
     {
-        summary.last_checkpoint = Some(save(step, epoch, best_val, false, &opt, &mut ema)?);
+        summary.last_checkpoint = Some(t.checkpoint(false)?);
     }
-    drop(rx);
-    let _ = loader.join();
     Ok(summary)
 }
 
 /// Validation with the current (EMA) weights: mean losses over `val_batches` fixed batches and
 /// the trajectory error in pixels at the model resolution (valid points, u and v).
-fn validate(
+fn validation(
     model: &Fram,
     ds: &Dataset,
     cfg: &ConfigFile,
