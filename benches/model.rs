@@ -379,8 +379,7 @@ fn bench_train(
         let grads = losses.total.backward()?;
         let t_bw = ms(t1);
         let t2 = Instant::now();
-        opt.step(&grads, Some(1.0))?;
-        ema.update(&vars)?;
+        opt.step_with_ema(&grads, Some(1.0), &mut ema, &vars)?;
         let t_op = ms(t2);
         drop(grads);
         drop(losses);
@@ -568,7 +567,7 @@ fn main() {
             r,
             "## Training step, batch {TRAIN_BATCH}\n\n\
              forward = `Fram::loss(…, train = true)` (batch-norm in training mode), backward = \
-             `loss.total.backward()`, optimiser = fram-train's `Adam::step` (two learning rates, clip 1.0) + `Ema::update`. \
+             `loss.total.backward()`, optimiser = fram-train's `Adam::step_with_ema` (two learning rates, clip 1.0, EMA). \
              Median ms over the measured steps; the first (cold) step is the warm-up, not in the \
              medians. GFLOP/s from the FLOP estimate (backward = 2 × forward).\n"
         );

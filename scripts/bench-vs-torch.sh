@@ -34,7 +34,14 @@ fi
 mkdir -p "$OUT"
 if [ "${FRAM_BENCH_REPORT_ONLY:-0}" != 1 ]; then
   echo "bench-vs-torch: building the benchmark"
-  cargo bench --locked --bench model --no-run
+  # The rounds run this binary directly: editing the sources during a run cannot rebuild it.
+  BIN=$(cargo bench --locked --bench model --no-run --message-format=json \
+    | python3 -c 'import json,sys
+for l in sys.stdin:
+    m = json.loads(l)
+    if m.get("reason") == "compiler-artifact" and m["target"]["name"] == "model" and "bench" in m["target"]["kind"] and m.get("executable"):
+        print(m["executable"])')
+  [ -x "$BIN" ] || { echo "bench-vs-torch: cargo did not report the benchmark executable" >&2; exit 1; }
   rm -f "$OUT"/vs-torch.fram.*.json "$OUT"/vs-torch.fram.*.md "$OUT"/vs-torch.torch.*.txt
   for r in $(seq 1 "$ROUNDS"); do
     # The tiny preset is fram-only: measured in the first round.
@@ -43,7 +50,7 @@ if [ "${FRAM_BENCH_REPORT_ONLY:-0}" != 1 ]; then
     echo "bench-vs-torch: round $r/$ROUNDS: fram (candle), $THREADS threads"
     # shellcheck disable=SC2086
     RAYON_NUM_THREADS="$THREADS" FRAM_BENCH_JSON="$OUT/vs-torch.fram.$r.json" \
-      cargo bench --locked --bench model -- $cases > "$OUT/vs-torch.fram.$r.md"
+      "$BIN" --bench $cases > "$OUT/vs-torch.fram.$r.md"
     echo "bench-vs-torch: round $r/$ROUNDS: PyTorch, $THREADS threads"
     "$VENV/bin/python" "$REF" --bench --threads "$THREADS" --no-train-bf16 > "$OUT/vs-torch.torch.$r.txt"
   done

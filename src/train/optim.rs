@@ -269,6 +269,38 @@ impl Adam {
     /// Vars without a gradient in `grads` are skipped: their values, moments and
     /// per-var step count are untouched (as torch skips params whose `.grad` is None).
     pub fn step(&mut self, grads: &GradStore, clip: Option<f64>) -> Result<StepStats> {
+        self.step_inner(grads, clip, None).map(|(stats, _)| stats)
+    }
+
+    /// [`Adam::step`] followed by [`Ema::update`] of `vars`, with the same values bit for bit;
+    /// where the fused CPU kernels apply, each var's weights, moments and EMA shadow are
+    /// updated in one pass over its buffers. A skipped (non-finite) step updates nothing.
+    pub fn step_with_ema(
+        &mut self,
+        grads: &GradStore,
+        clip: Option<f64>,
+        ema: &mut Ema,
+        vars: &[(String, Var)],
+    ) -> Result<StepStats> {
+        if ema.is_swapped() {
+            bail!("optim: EMA update while the EMA weights are swapped in");
+        }
+        ema.match_vars(vars)?;
+        let (stats, done) = self.step_inner(grads, clip, Some(ema))?;
+        if stats.grad_norm.is_finite() {
+            ema.update_except(vars, &done)?;
+        }
+        Ok(stats)
+    }
+
+    /// The step; with `ema`, the vars whose EMA shadow was updated with them (by name).
+    fn step_inner(
+        &mut self,
+        grads: &GradStore,
+        clip: Option<f64>,
+        ema: Option<&Ema>,
+    ) -> Result<(StepStats, HashSet<String>)> {
+        let mut ema_done = HashSet::new();
         // Collect (group, slot, grad) and the per-var sums of squares, in a fixed order: on the
         // CPU in f32 by one read-only pass each (`fused::sum_squares`, on both paths, so that
         // they clip alike), elsewhere as tensors reduced on their device.
@@ -311,10 +343,11 @@ impl Adam {
             + per_var.iter().map(|&x| f64::from(x)).sum::<f64>())
         .sqrt();
         if !grad_norm.is_finite() {
-            return Ok(StepStats {
+            let stats = StepStats {
                 grad_norm,
                 clip_scale: 1.0,
-            });
+            };
+            return Ok((stats, ema_done));
         }
         let clip_scale = match clip {
             Some(c) if grad_norm > c => c / (grad_norm + 1e-6),
@@ -338,17 +371,23 @@ impl Adam {
             let bc2 = 1.0 - beta2.powi(texp);
             let theta_raw = s.var.as_tensor();
             if self.fused && fused::applies(&[theta_raw, &s.m, &s.v, &grad]) {
-                // The same update in three in-place passes (bit for bit, see `fused`).
+                // The same update in one in-place pass (bit for bit, see `fused`), with the EMA
+                // shadow's when it can be updated alike.
+                let shadow = ema.and_then(|e| e.fused_shadow(&s.name, theta_raw));
                 fused::adam_update(
                     theta_raw,
                     &s.m,
                     &s.v,
                     &grad,
+                    shadow.map(|sh| (sh, ema.map_or(0.0, |e| e.decay))),
                     (clip_scale != 1.0).then_some(clip_scale),
                     (weight_decay != 0.0).then_some(weight_decay),
                     (beta1, beta2, eps),
                     (lr / bc1, 1.0 / bc2.sqrt()),
                 )?;
+                if shadow.is_some() {
+                    ema_done.insert(s.name.clone());
+                }
                 s.t = t;
                 continue;
             }
@@ -374,10 +413,11 @@ impl Adam {
             s.t = t;
         }
         self.steps += 1;
-        Ok(StepStats {
+        let stats = StepStats {
             grad_norm,
             clip_scale,
-        })
+        };
+        Ok((stats, ema_done))
     }
 
     /// Number of applied steps (calls of [`Adam::step`] that were not skipped for a
@@ -555,6 +595,17 @@ impl Ema {
         self.backup.is_some()
     }
 
+    /// The shadow of var `name` when the fused kernels may update it together with `theta`
+    /// (the var's new value): CPU, f32, contiguous, same shape, not swapped.
+    fn fused_shadow(&self, name: &str, theta: &Tensor) -> Option<&Tensor> {
+        let s = &self.shadow[*self.index.get(name)?].1;
+        let ok = self.fused
+            && !self.is_swapped()
+            && s.shape() == theta.shape()
+            && fused::applies(&[s, theta]);
+        ok.then_some(s)
+    }
+
     /// Maps `vars` onto shadow indices: every shadow name exactly once, shapes equal.
     fn match_vars(&self, vars: &[(String, Var)]) -> Result<Vec<usize>> {
         if vars.len() != self.shadow.len() {
@@ -591,12 +642,21 @@ impl Ema {
     /// shadow ← d·shadow + (1−d)·θ for every var (matched by name; the same set of
     /// names as at construction). Errors while swapped.
     pub fn update(&mut self, vars: &[(String, Var)]) -> Result<()> {
+        self.update_except(vars, &HashSet::new())
+    }
+
+    /// [`Ema::update`] of the vars not named in `done` (whose shadows the optimiser's fused
+    /// step already updated); `vars` is checked in full.
+    fn update_except(&mut self, vars: &[(String, Var)], done: &HashSet<String>) -> Result<()> {
         if self.is_swapped() {
             bail!("optim: EMA update while the EMA weights are swapped in");
         }
         let idx = self.match_vars(vars)?;
         let d = self.decay;
-        for ((_, var), i) in vars.iter().zip(idx) {
+        for ((name, var), i) in vars.iter().zip(idx) {
+            if done.contains(name) {
+                continue;
+            }
             let s = &self.shadow[i].1;
             if self.fused && fused::applies(&[s, var.as_tensor()]) {
                 fused::ema_update(s, var.as_tensor(), d)?;
@@ -714,9 +774,10 @@ mod tests {
     #[test]
     fn fused_kernels_match_the_tensor_path_bit_for_bit() {
         // Sizes below and above fused::CHUNK (the rayon split), an odd one; clipping and
-        // weight decay on; a var that misses its gradient in one step.
+        // weight decay on; a var that misses its gradient in one step. `together`: the
+        // optimiser and the EMA in one `step_with_ema` (one pass per var when fused).
         let sizes = [7usize, 40_000, 100_003];
-        let run = |fused: bool| {
+        let run = |fused: bool, together: bool| {
             let vars: Vec<(String, Var)> = sizes
                 .iter()
                 .enumerate()
@@ -747,8 +808,12 @@ mod tests {
                     g.insert(v.as_tensor(), Tensor::new(vals, &cpu()).unwrap());
                 }
                 let clip = if step % 2 == 0 { Some(0.5) } else { None };
-                norms.push(adam.step(&g, clip).unwrap());
-                ema.update(&vars).unwrap();
+                if together {
+                    norms.push(adam.step_with_ema(&g, clip, &mut ema, &vars).unwrap());
+                } else {
+                    norms.push(adam.step(&g, clip).unwrap());
+                    ema.update(&vars).unwrap();
+                }
             }
             let mut out: Vec<Vec<u32>> = vars.iter().map(|(_, v)| bits(v.as_tensor())).collect();
             out.extend(
@@ -761,13 +826,18 @@ mod tests {
             out.extend(ema.tensors().unwrap().iter().map(|(_, t)| bits(t)));
             (out, norms)
         };
-        let (fused, fused_norms) = run(true);
-        let (plain, plain_norms) = run(false);
-        assert_eq!(fused_norms, plain_norms);
-        assert!(fused_norms.iter().any(|s| s.clip_scale != 1.0));
-        assert_eq!(fused.len(), plain.len());
-        for (i, (a, b)) in fused.iter().zip(&plain).enumerate() {
-            assert!(a == b, "tensor {i} differs");
+        let (plain, plain_norms) = run(false, false);
+        assert!(plain_norms.iter().any(|s| s.clip_scale != 1.0));
+        for (fused, together) in [(true, false), (true, true), (false, true)] {
+            let (got, norms) = run(fused, together);
+            assert_eq!(norms, plain_norms);
+            assert_eq!(got.len(), plain.len());
+            for (i, (a, b)) in got.iter().zip(&plain).enumerate() {
+                assert!(
+                    a == b,
+                    "tensor {i} differs (fused {fused}, together {together})"
+                );
+            }
         }
     }
 

@@ -606,7 +606,9 @@ impl<'a> Trainer<'a> {
         let t2 = Instant::now();
         let grads = l.total.backward()?;
         let t3 = Instant::now();
-        let stats = self.opt.step(&grads, Some(tc.grad_clip))?;
+        let stats =
+            self.opt
+                .step_with_ema(&grads, Some(tc.grad_clip), &mut self.ema, &self.vars)?;
         if !stats.grad_norm.is_finite() {
             return Err(TrainError::NonFinite {
                 step,
@@ -614,7 +616,6 @@ impl<'a> Trainer<'a> {
                 value: stats.grad_norm,
             });
         }
-        self.ema.update(&self.vars)?;
         let t4 = Instant::now();
         for (acc, (a, b)) in
             self.window
