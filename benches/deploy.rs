@@ -42,7 +42,7 @@ fn policy(config: &Path) -> Policy {
     let (model, varmap, enc) = build_from_file(&cfg.model, &cfg.weights, 0, &dev).expect("model");
     // Random weights: no data statistics to scale by.
     let norm =
-        fram::data::normalize::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
+        fram::model::normalize::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
     Policy::new(model, varmap, enc, dev, norm).expect("policy")
 }
 

@@ -6,8 +6,8 @@
 //! | [`util`] | atomic whole-file writes and the temporaries of killed runs; the seeded RNG | — |
 //! | [`geometry`] | rotations, cameras and projection, MJCF frame chains, UR5e kinematics, the label-point and state layouts | — |
 //! | [`viz`] | pictures of labels and predictions | util |
-//! | [`data`] | LIBERO HDF5 and MCAP readers and writers, robot demo files, the label file, input collection and naming, the training dataset | geometry, util |
-//! | [`model`] | the FRAM network and its CPU kernels, checkpoints, hub weights | data (the normalisation a checkpoint carries), geometry, util |
+//! | [`data`] | LIBERO HDF5 and MCAP readers and writers, robot demo files, the label file, input collection and naming, the training dataset | model (the normalisation), geometry, util |
+//! | [`model`] | the FRAM network and its CPU kernels, checkpoints and the normalisation they carry, hub weights | geometry, util |
 //! | [`label`] | the §III-C label generator and the `fram-label libero` job | data, geometry, viz, util |
 //! | [`ingest`] | recordings (MCAP) → robot demo files + labels: the `fram-label mcap` job | label, data, geometry |
 //! | [`policy`] | inference runtime shared by fram-eval and fram-deploy | model, data, util |
@@ -15,7 +15,8 @@
 //! | [`sim`] | fram-eval: LIBERO simulator bridge, evaluation, replay, demo collection | policy, data, geometry, viz, util |
 //! | [`robot`] | fram-deploy: RTDE, the servo program, grippers, cameras, the controller simulator | policy, ingest, data, geometry, util |
 //!
-//! The binaries in `src/bin/` parse arguments and wire these together.
+//! The binaries in `src/bin/` parse arguments and wire these together. What each module *may*
+//! import is the README's architecture table, which `tests/structure.rs` checks.
 pub mod data;
 pub mod geometry;
 pub mod ingest;

@@ -3,7 +3,7 @@
 //! embeddings, and sample H-step action chunks by flow matching. Besides the actions it returns
 //! the predicted trajectory of every view and the positions the local features were read from,
 //! for pictures and videos. States are normalised and actions un-normalised here with the
-//! checkpoint's statistics ([`crate::data::normalize`]): callers see robot units only.
+//! checkpoint's statistics ([`crate::model::normalize`]): callers see robot units only.
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -11,7 +11,7 @@ use candle_nn::VarMap;
 use image::RgbImage;
 
 use crate::data::batch::image_to_chw;
-use crate::data::normalize::Normalization;
+use crate::model::normalize::Normalization;
 use crate::model::checkpoint::{self, CheckpointError, CheckpointMeta, WeightSourceSpec};
 use crate::model::hub::{load_text_encoder, LoadError};
 use crate::model::siglip_text::{TextEncoder, TextError};

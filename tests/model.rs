@@ -191,7 +191,7 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         text_weights: checkpoint::WeightSourceSpec::hub("google/siglip-base-patch16-224", "main"),
         info: Default::default(),
         // An untrained model: no data statistics to scale by.
-        normalization: Some(fram::data::normalize::Normalization::identity(
+        normalization: Some(fram::model::normalize::Normalization::identity(
             cfg.action_dim,
             cfg.state_dim,
         )),

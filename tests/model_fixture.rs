@@ -129,7 +129,7 @@ fn tiny_model_overfits_a_fixture_batch_and_serves_it() {
         text_weights: WeightSourceSpec::random(0),
         info: Default::default(),
         // An untrained model: no data statistics to scale by.
-        normalization: Some(fram::data::normalize::Normalization::identity(
+        normalization: Some(fram::model::normalize::Normalization::identity(
             cfg.action_dim,
             cfg.state_dim,
         )),

@@ -98,7 +98,7 @@ fn config_weights_load_into_the_model() {
         text_weights: embedded,
         info: Default::default(),
         // An untrained model: no data statistics to scale by.
-        normalization: Some(fram::data::normalize::Normalization::identity(
+        normalization: Some(fram::model::normalize::Normalization::identity(
             cfg.action_dim,
             cfg.state_dim,
         )),

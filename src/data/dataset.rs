@@ -15,7 +15,7 @@ use crate::data::batch::{action_chunk, image_to_chw, BatchData};
 use crate::data::files::{combine_hashes, output_path};
 use crate::data::labels_file::{staleness, DemoLabels, LabelReader};
 use crate::data::libero::{DataError, LiberoFile, ObsAlignment};
-use crate::data::normalize::Normalization;
+use crate::model::normalize::Normalization;
 use crate::data::robot_demos;
 use crate::data::task;
 use crate::geometry::layout::POINT_DIM;
@@ -277,7 +277,7 @@ impl Dataset {
     }
 
     /// Per-dimension action and state statistics of the training split (see
-    /// [`crate::data::normalize`]).
+    /// [`crate::model::normalize`]).
     pub fn normalization(&self) -> &Normalization {
         &self.norm
     }

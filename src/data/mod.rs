@@ -9,7 +9,6 @@ pub mod libero;
 pub mod libero_writer;
 pub mod mcap_reader;
 pub mod mcap_writer;
-pub mod normalize;
 pub mod recording_layout;
 pub mod resize;
 pub mod robot_demos;

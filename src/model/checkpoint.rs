@@ -47,9 +47,9 @@ pub struct CheckpointMeta {
     #[serde(default)]
     pub info: serde_json::Map<String, serde_json::Value>,
     /// The action and state statistics the model was trained with: inference refuses a
-    /// checkpoint without them (see [`crate::data::normalize`]).
+    /// checkpoint without them (see [`crate::model::normalize`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub normalization: Option<crate::data::normalize::Normalization>,
+    pub normalization: Option<crate::model::normalize::Normalization>,
     /// How the training images were made, so an evaluator can make its inputs the same way.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub images: Option<ImageProvenance>,

@@ -13,6 +13,7 @@ pub mod hub;
 pub mod init;
 pub mod layers;
 pub mod loss;
+pub mod normalize;
 pub mod pool;
 pub mod resnet;
 pub mod rowwise;

@@ -244,7 +244,7 @@ struct Ckpt<'a> {
     varmap: &'a VarMap,
     opt: &'a Adam,
     ema: &'a mut Ema,
-    norm: &'a crate::data::normalize::Normalization,
+    norm: &'a crate::model::normalize::Normalization,
     native_size: Option<usize>,
 }
 
@@ -428,7 +428,7 @@ struct Trainer<'a> {
     opt: Adam,
     ema: Ema,
     weights: LossWeights,
-    norm: crate::data::normalize::Normalization,
+    norm: crate::model::normalize::Normalization,
     native_size: Option<usize>,
     metrics: std::fs::File,
     metrics_path: PathBuf,
