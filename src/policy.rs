@@ -11,9 +11,9 @@ use candle_nn::VarMap;
 use image::RgbImage;
 
 use crate::data::batch::image_to_chw;
-use crate::model::normalize::Normalization;
 use crate::model::checkpoint::{self, CheckpointError, CheckpointMeta, WeightSourceSpec};
 use crate::model::hub::{load_text_encoder, LoadError};
+use crate::model::normalize::Normalization;
 use crate::model::siglip_text::{TextEncoder, TextError};
 use crate::model::toy_text::toy_text_encoder;
 use crate::model::{Fram, FramConfig, Observation};

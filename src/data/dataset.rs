@@ -15,10 +15,10 @@ use crate::data::batch::{action_chunk, image_to_chw, BatchData};
 use crate::data::files::{combine_hashes, output_path};
 use crate::data::labels_file::{staleness, DemoLabels, LabelReader};
 use crate::data::libero::{DataError, LiberoFile, ObsAlignment};
-use crate::model::normalize::Normalization;
 use crate::data::robot_demos;
 use crate::data::task;
 use crate::geometry::layout::POINT_DIM;
+use crate::model::normalize::Normalization;
 use crate::util::rng::SplitMix64;
 
 /// Why a dataset cannot be used.
