@@ -19,7 +19,12 @@ fn allowed_table(readme: &str) -> BTreeMap<String, BTreeSet<String>> {
     let mut table = BTreeMap::new();
     let mut in_table = false;
     for line in section.lines() {
-        let cells: Vec<&str> = line.trim().trim_matches('|').split('|').map(str::trim).collect();
+        let cells: Vec<&str> = line
+            .trim()
+            .trim_matches('|')
+            .split('|')
+            .map(str::trim)
+            .collect();
         if !line.trim_start().starts_with('|') {
             if in_table {
                 break;
@@ -35,7 +40,11 @@ fn allowed_table(readme: &str) -> BTreeMap<String, BTreeSet<String>> {
             in_table = true;
             continue;
         }
-        if !in_table || cells.iter().all(|c| c.chars().all(|ch| ch == '-' || ch == ':')) {
+        if !in_table
+            || cells
+                .iter()
+                .all(|c| c.chars().all(|ch| ch == '-' || ch == ':'))
+        {
             continue;
         }
         let name = cells[0].trim_matches('`').to_string();
@@ -51,7 +60,10 @@ fn allowed_table(readme: &str) -> BTreeMap<String, BTreeSet<String>> {
             "module `{name}` has two rows in the architecture table"
         );
     }
-    assert!(!table.is_empty(), "no rows in the README's architecture table");
+    assert!(
+        !table.is_empty(),
+        "no rows in the README's architecture table"
+    );
     table
 }
 
@@ -60,7 +72,9 @@ fn declared_modules(lib: &str) -> BTreeSet<String> {
     lib.lines()
         .filter_map(|l| {
             let l = l.trim();
-            let rest = l.strip_prefix("pub mod ").or_else(|| l.strip_prefix("mod "))?;
+            let rest = l
+                .strip_prefix("pub mod ")
+                .or_else(|| l.strip_prefix("mod "))?;
             Some(rest.trim_end_matches(';').trim().to_string())
         })
         .collect()
@@ -183,7 +197,10 @@ fn modules_import_only_what_the_readme_architecture_table_allows() {
             }
         }
     }
-    assert!(seen_edges > 0, "no cross-module paths found: the scan is broken");
+    assert!(
+        seen_edges > 0,
+        "no cross-module paths found: the scan is broken"
+    );
     assert!(
         violations.is_empty(),
         "imports against the README's architecture table (fix the import, or change the \
