@@ -565,9 +565,13 @@ fn film_conditions_the_feature_maps_on_the_language_embedding() {
         .feature_maps(&one(&i.images), &one(&i.emb), false)
         .expect("F");
     let in_batch = f1.narrow(0, v, v).expect("rows");
+    // To f32 rounding relative to the maps' size: a single sample's few rows take the
+    // dot-product kernel of `model::skinny`, the batch's the general matrix product.
+    let scale = scalar(&in_batch.abs().expect("abs").max_all().expect("max"));
+    let err = max_abs_diff(&alone, &in_batch);
     assert!(
-        max_abs_diff(&alone, &in_batch) < 1e-5,
-        "e_ℓ reaches the wrong sample's views"
+        err < 1e-5 * scale.max(1.0),
+        "e_ℓ reaches the wrong sample's views (max diff {err}, maps up to {scale})"
     );
 
     {

@@ -131,7 +131,13 @@ impl Linear {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The bias is added by `bcast::add`, whose backward sums over the tokens fast.
-        let y = candle_nn::Linear::new(cast_like(&self.weight, x)?, None).forward(x)?;
+        // Few rows (a batch-1 chunk's tokens, c_t): the dot-product kernel of `skinny`.
+        let w = cast_like(&self.weight, x)?;
+        let y = if super::skinny::applies(x, &w) {
+            super::skinny::matmul_t(x, &w)?
+        } else {
+            candle_nn::Linear::new(w, None).forward(x)?
+        };
         match &self.bias {
             Some(b) => super::bcast::add(&y, &cast_like(b, &y)?),
             None => Ok(y),

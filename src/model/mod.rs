@@ -19,6 +19,7 @@ pub mod resnet;
 pub mod rowwise;
 pub mod sampler;
 pub mod siglip_text;
+pub mod skinny;
 #[cfg(test)]
 mod test_util;
 pub mod threads;
