@@ -106,7 +106,7 @@ impl Policy {
     ) -> Result<Self, PolicyError> {
         let cfg = model.config();
         norm.check(cfg.action_dim, cfg.state_dim)
-            .map_err(PolicyError::Normalization)?;
+            .map_err(|e| PolicyError::Normalization(e.message))?;
         Ok(Self {
             model,
             _varmap: varmap,

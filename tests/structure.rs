@@ -223,3 +223,147 @@ fn the_scanner_sees_plain_grouped_and_commented_paths() {
     assert!(t["a"].is_empty());
     assert_eq!(t["b"].iter().collect::<Vec<_>>(), ["a", "c"]);
 }
+
+/// Longest function allowed outside tests (the README's "how we write code").
+const MAX_FN_LINES: usize = 120;
+
+/// `(first line, name, lines)` of every `fn` in `src` before its `#[cfg(test)]` module: from the
+/// `fn` line to the line of its closing brace, braces in strings, chars and comments ignored.
+fn functions(src: &str) -> Vec<(usize, String, usize)> {
+    let lines: Vec<&str> = src.lines().collect();
+    let code: Vec<String> = lines.iter().map(|l| strip_literals(l)).collect();
+    let mut out = Vec::new();
+    for (i, l) in code.iter().enumerate() {
+        if l.trim_start().starts_with("#[cfg(test)]") {
+            break;
+        }
+        let Some(name) = fn_name(l) else { continue };
+        let (mut depth, mut opened) = (0i64, false);
+        for (j, c) in code.iter().enumerate().skip(i) {
+            for ch in c.chars() {
+                match ch {
+                    '{' => {
+                        depth += 1;
+                        opened = true;
+                    }
+                    '}' => depth -= 1,
+                    _ => {}
+                }
+            }
+            if !opened && c.trim_end().ends_with(';') {
+                break; // a declaration without a body
+            }
+            if opened && depth <= 0 {
+                out.push((i + 1, name.clone(), j - i + 1));
+                break;
+            }
+        }
+    }
+    out
+}
+
+/// The name after `fn` when `line` starts a function item.
+fn fn_name(line: &str) -> Option<String> {
+    let mut words = line.split_whitespace().peekable();
+    while let Some(w) = words.peek() {
+        let modifier = w.starts_with("pub")
+            || matches!(
+                *w,
+                "async" | "unsafe" | "const" | "extern" | "\"\"" | "default"
+            );
+        if !modifier {
+            break;
+        }
+        words.next();
+    }
+    if words.next()? != "fn" {
+        return None;
+    }
+    let name: String = words
+        .next()?
+        .chars()
+        .take_while(|c| c.is_alphanumeric() || *c == '_')
+        .collect();
+    (!name.is_empty()).then_some(name)
+}
+
+/// `line` with string and char literals emptied and a trailing `//` comment cut.
+fn strip_literals(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '/' if chars.peek() == Some(&'/') => break,
+            '"' => {
+                while let Some(d) = chars.next() {
+                    match d {
+                        '\\' => {
+                            chars.next();
+                        }
+                        '"' => break,
+                        _ => {}
+                    }
+                }
+                out.push_str("\"\"");
+            }
+            '\'' => {
+                // A char literal ('x', '\n', '{') or a lifetime ('a).
+                let rest: String = chars.clone().take(3).collect();
+                let lit = rest.starts_with('\\') || rest.chars().nth(1) == Some('\'');
+                if lit {
+                    for d in chars.by_ref() {
+                        if d == '\'' {
+                            break;
+                        }
+                    }
+                    out.push_str("' '");
+                } else {
+                    out.push('\'');
+                }
+            }
+            _ => out.push(c),
+        }
+    }
+    out
+}
+
+#[test]
+fn no_library_or_binary_function_is_longer_than_the_limit() {
+    let root = common::root();
+    let mut files = Vec::new();
+    rust_files(&root.join("src"), &mut files);
+    assert!(files.len() > 50, "the scan found {} files", files.len());
+    let mut long = Vec::new();
+    let mut seen = 0;
+    for f in &files {
+        let text = std::fs::read_to_string(f).expect("source file");
+        for (line, name, n) in functions(&text) {
+            seen += 1;
+            if n > MAX_FN_LINES {
+                let rel = f.strip_prefix(&root).unwrap_or(f).display().to_string();
+                long.push(format!("{rel}:{line}: fn {name} has {n} lines"));
+            }
+        }
+    }
+    assert!(
+        seen > 500,
+        "only {seen} functions found: the scan is broken"
+    );
+    assert!(
+        long.is_empty(),
+        "functions over {MAX_FN_LINES} lines (split them by role):\n{}",
+        long.join("\n")
+    );
+}
+
+#[test]
+fn the_function_scanner_measures_bodies_and_skips_literals_and_tests() {
+    let src = "pub(crate) fn a(x: &str) -> char {\n    let s = \"}}{\";\n    let c = '{';\n    \
+               // }\n    '}'\n}\nfn decl();\nasync fn b<'a>(v: &'a u8) {\n}\n#[cfg(test)]\nfn t() {\n}\n";
+    let got = functions(src);
+    assert_eq!(
+        got,
+        [(1, "a".to_string(), 6), (8, "b".to_string(), 2)],
+        "{got:?}"
+    );
+}

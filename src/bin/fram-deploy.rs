@@ -179,52 +179,8 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
     let policy = Policy::from_checkpoint(checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading {}", checkpoint.display()))?;
 
-    let mut cameras: Vec<Box<dyn FrameSource>> = Vec::new();
-    for (c, arm) in cfg.arms.iter().zip(&arms) {
-        let replay = a.camera_replay.clone().or_else(|| c.camera.replay.clone());
-        let cam: Box<dyn FrameSource> = match (&replay, &c.camera.device) {
-            (Some(r), _) => Box::new(
-                McapReplay::open(r, &arm.spec.camera.image_topic, true)
-                    .with_context(|| format!("{} camera replay", c.view))?,
-            ),
-            (None, Some(d)) if a.robot == RobotArg::Real => Box::new(
-                V4l2Camera::open(d, c.camera.width, c.camera.height, c.camera.fps)
-                    .with_context(|| format!("{} camera", c.view))?,
-            ),
-            _ => bail!(
-                "{}: --robot sim needs camera replays (--camera-replay REC.mcap or camera.replay in the config)",
-                c.view
-            ),
-        };
-        cameras.push(cam);
-    }
-
-    let mut sims = Vec::new();
-    let endpoints: Vec<Endpoints> = match a.robot {
-        RobotArg::Real => cfg
-            .arms
-            .iter()
-            .map(|c| Endpoints {
-                rtde: c.rtde_addr(),
-                script: c.script_addr(),
-                gripper: c.gripper_addr(),
-            })
-            .collect(),
-        RobotArg::Sim => {
-            for _ in &cfg.arms {
-                let sc = SimControllerConfig {
-                    bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
-                    rtde_port: 0,
-                    script_port: 0,
-                    gripper_port: 0,
-                    dashboard_port: 0,
-                    ..SimControllerConfig::default()
-                };
-                sims.push(SimController::spawn(&sc).context("starting a controller simulator")?);
-            }
-            sims.iter().map(SimController::endpoints).collect()
-        }
-    };
+    let cameras = open_cameras(&a, &cfg, &arms)?;
+    let (endpoints, sims) = controllers(a.robot, &cfg)?;
     for (c, e) in cfg.arms.iter().zip(&endpoints) {
         eprintln!(
             "{}: controller {} (script {}, gripper {})",
@@ -253,6 +209,93 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
         s.shutdown();
     }
 
+    print_report(&report, &cfg);
+    if let Some(r) = &a.record {
+        println!("recorded {}", r.display());
+    }
+    match report.cause {
+        StopCause::Finished => {
+            println!("finished");
+            Ok(ExitCode::SUCCESS)
+        }
+        StopCause::Interrupted => {
+            println!("interrupted: both arms stopped");
+            Ok(ExitCode::SUCCESS)
+        }
+        StopCause::Fault(m) => {
+            eprintln!("stopped: {m}");
+            Ok(ExitCode::FAILURE)
+        }
+    }
+}
+
+/// Each arm's camera: a replay (`--camera-replay` or the config's), or its V4L2 device on the
+/// real robot.
+fn open_cameras(
+    a: &RunArgs,
+    cfg: &DeployConfig,
+    arms: &[Arm],
+) -> Result<Vec<Box<dyn FrameSource>>> {
+    let mut cameras: Vec<Box<dyn FrameSource>> = Vec::new();
+    for (c, arm) in cfg.arms.iter().zip(arms) {
+        let replay = a.camera_replay.clone().or_else(|| c.camera.replay.clone());
+        let cam: Box<dyn FrameSource> = match (&replay, &c.camera.device) {
+            (Some(r), _) => Box::new(
+                McapReplay::open(r, &arm.spec.camera.image_topic, true)
+                    .with_context(|| format!("{} camera replay", c.view))?,
+            ),
+            (None, Some(d)) if a.robot == RobotArg::Real => Box::new(
+                V4l2Camera::open(d, c.camera.width, c.camera.height, c.camera.fps)
+                    .with_context(|| format!("{} camera", c.view))?,
+            ),
+            _ => bail!(
+                "{}: --robot sim needs camera replays (--camera-replay REC.mcap or camera.replay in the config)",
+                c.view
+            ),
+        };
+        cameras.push(cam);
+    }
+
+    Ok(cameras)
+}
+
+/// Each arm's controller endpoints: the config's on the real robot, or a controller simulator
+/// started per arm on loopback (returned too, to be shut down).
+fn controllers(
+    robot: RobotArg,
+    cfg: &DeployConfig,
+) -> Result<(Vec<Endpoints>, Vec<SimController>)> {
+    let mut sims = Vec::new();
+    let endpoints: Vec<Endpoints> = match robot {
+        RobotArg::Real => cfg
+            .arms
+            .iter()
+            .map(|c| Endpoints {
+                rtde: c.rtde_addr(),
+                script: c.script_addr(),
+                gripper: c.gripper_addr(),
+            })
+            .collect(),
+        RobotArg::Sim => {
+            for _ in &cfg.arms {
+                let sc = SimControllerConfig {
+                    bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
+                    rtde_port: 0,
+                    script_port: 0,
+                    gripper_port: 0,
+                    dashboard_port: 0,
+                    ..SimControllerConfig::default()
+                };
+                sims.push(SimController::spawn(&sc).context("starting a controller simulator")?);
+            }
+            sims.iter().map(SimController::endpoints).collect()
+        }
+    };
+    Ok((endpoints, sims))
+}
+
+/// The session's timing and safety figures.
+fn print_report(report: &session::SessionReport, cfg: &DeployConfig) {
     let ms = |x: f64| x * 1e3;
     println!("chunks: {}", report.chunks);
     if let Some((p50, p99)) = percentiles(&report.inference_s) {
@@ -296,22 +339,5 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
     match (&report.stop_time_s, report.arms_stopped) {
         (Some(t), true) => println!("both arms stopped {:.0} ms after the stop decision", ms(*t)),
         _ => println!("warning: not every arm confirmed it stopped"),
-    }
-    if let Some(r) = &a.record {
-        println!("recorded {}", r.display());
-    }
-    match report.cause {
-        StopCause::Finished => {
-            println!("finished");
-            Ok(ExitCode::SUCCESS)
-        }
-        StopCause::Interrupted => {
-            println!("interrupted: both arms stopped");
-            Ok(ExitCode::SUCCESS)
-        }
-        StopCause::Fault(m) => {
-            eprintln!("stopped: {m}");
-            Ok(ExitCode::FAILURE)
-        }
     }
 }

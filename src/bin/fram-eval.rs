@@ -306,6 +306,16 @@ impl Progress for Bar {
     }
 }
 
+/// The episodes a command selects, with what LIBERO-Plus's listing knows of their tasks.
+struct Selection {
+    episodes: Vec<EpisodeKey>,
+    categories: HashMap<(String, usize), String>,
+    instructions: HashMap<(String, usize), String>,
+    task_names: HashMap<(String, usize), String>,
+    /// The source of LIBERO-Plus's perturbation categories (null for LIBERO).
+    classification_source: serde_json::Value,
+}
+
 fn evaluate(a: EvalArgs) -> Result<ExitCode> {
     let Some(ckpt) = a.checkpoint.clone() else {
         bail!("--checkpoint is required (a NAME with NAME.safetensors and NAME.json)");
@@ -319,50 +329,16 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
     let plus = suite == Suite::Plus;
     let flavour = if plus { Flavour::Plus } else { Flavour::Libero };
     let setup = worker_setup(&a.sim, flavour, Some(a.out.join("workers")))?;
-    let mut categories = HashMap::new();
-    let mut instructions = HashMap::new();
-    let mut task_names = HashMap::new();
-    let mut classification_source = serde_json::Value::Null;
-    let mut episodes = if plus {
-        let classes = match &a.plus_classification {
-            Some(path) => {
-                classification_source = serde_json::json!(path);
-                Some(Classification::load(path)?)
-            }
-            None => {
-                classification_source = serde_json::json!("task names");
-                eprintln!("note: no --plus-classification: perturbation categories are parsed from the task names (each LIBERO-Plus task perturbs one dimension); pass LIBERO-Plus's task_classification.json to use the official file");
-                None
-            }
-        };
-        eprintln!("listing LIBERO-Plus tasks…");
-        let e = plus::list_episodes(
-            &setup,
-            a.plus_suites.as_deref(),
-            a.tasks.as_deref(),
-            classes.as_ref(),
-        )?;
-        categories = e.categories;
-        instructions = e.instructions;
-        task_names = e.names;
-        e.keys
-    } else {
-        let suites: Vec<String> = suite
-            .libero_suites()
-            .into_iter()
-            .map(String::from)
-            .collect();
-        eval::episode_list(&suites, a.tasks.as_deref(), a.episodes).map_err(anyhow::Error::msg)?
-    };
+    let mut sel = select_episodes(&a, suite, &setup)?;
     if let Some(s) = &a.shard {
         let (i, n) = results::parse_shard(s).map_err(anyhow::Error::msg)?;
-        episodes = results::shard(&episodes, i, n);
+        sel.episodes = results::shard(&sel.episodes, i, n);
     }
     // Results of another checkpoint or protocol must not mix with these.
     let run = results::RunIdentity {
         checkpoint: &ckpt,
         benchmark: if plus { "libero-plus" } else { "libero" },
-        plus_classification: classification_source,
+        plus_classification: sel.classification_source.clone(),
         settle_steps: a.settle_steps,
         max_steps: a.max_steps,
         seed: a.seed,
@@ -374,91 +350,150 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
     for w in log.warnings() {
         eprintln!("warning: {w}");
     }
-    let pending = results::pending(&episodes, &done);
+    let pending = results::pending(&sel.episodes, &done);
     eprintln!(
         "{} episodes, {} already in {} — {} to run on {} worker(s)",
-        episodes.len(),
-        episodes.len() - pending.len(),
+        sel.episodes.len(),
+        sel.episodes.len() - pending.len(),
         a.out.join("episodes.jsonl").display(),
         pending.len(),
         a.workers
     );
+    let episodes = sel.episodes.clone();
     if !pending.is_empty() {
-        let policy = Policy::from_checkpoint(&ckpt, &candle_core::Device::Cpu)
-            .with_context(|| format!("loading checkpoint {}", ckpt.display()))?;
-        let model_size = policy.config().image_size;
-        // Render as the training data was made: at its stored size, resized to the model's.
-        let render_size = if plus {
-            // LIBERO-Plus's sensor-noise code needs 256 px (fog) / ≥ 224 (glass blur): render at
-            // its evaluation size; the policy resizes to the model's.
-            Some(PLUS_IMAGE_SIZE)
-        } else {
-            match policy.training_image_size() {
-                Some(n) => {
-                    if n != model_size {
-                        eprintln!(
-                            "rendering at {n} px, the size of the training images (the model resizes to {model_size})"
-                        );
-                    }
-                    Some(n)
-                }
-                None => {
-                    eprintln!(
-                        "warning: {} does not record the size of its training images; rendering at the model's {model_size} px, which differs from training if its data was stored at another size",
-                        ckpt.display()
-                    );
-                    None
-                }
-            }
-        };
-        let stop = Arc::new(AtomicBool::new(false));
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;
-        }
-        let bar = ProgressBar::new(pending.len() as u64);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} episodes, ETA {eta} {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        let progress = Bar {
-            bar,
-            done: Mutex::new((0, 0)),
-        };
-        let settings = EvalSettings {
-            episodes: pending,
-            workers: a.workers,
-            settle_steps: a.settle_steps,
-            max_steps: a.max_steps,
-            video: a.video,
-            video_dir: a.out.join("videos"),
-            seed: a.seed,
-            fault: a.inject_fault.map(|f| match f {
-                FaultArg::KillWorker => Fault::KillWorker,
-                FaultArg::HangWorker => Fault::HangWorker,
-            }),
-            categories,
-            task_names,
-            language: if plus {
-                LanguageSource::PerTask(instructions)
-            } else {
-                LanguageSource::TaskName
-            },
-            render_size,
-            robot_init_qpos: plus,
-        };
-        let log = Mutex::new(log);
-        let r = eval::run(&policy, &setup, &settings, &log, &progress, &stop);
-        progress.bar.finish();
-        r.map_err(anyhow::Error::msg)?;
-        if stop.load(std::sync::atomic::Ordering::Relaxed) {
-            eprintln!(
-                "interrupted: finished episodes are saved; re-run the same command to continue"
-            );
-        }
+        run_pending(&a, &ckpt, plus, &setup, sel, pending, log)?;
     }
     summarize(&a.out, &episodes)
+}
+
+/// The command's episodes: LIBERO's suites × tasks × initial states, or LIBERO-Plus's listing
+/// (through a worker) with its categories, instructions and task names.
+fn select_episodes(a: &EvalArgs, suite: Suite, setup: &WorkerSetup) -> Result<Selection> {
+    if suite != Suite::Plus {
+        let suites: Vec<String> = suite
+            .libero_suites()
+            .into_iter()
+            .map(String::from)
+            .collect();
+        let episodes = eval::episode_list(&suites, a.tasks.as_deref(), a.episodes)
+            .map_err(anyhow::Error::msg)?;
+        return Ok(Selection {
+            episodes,
+            categories: HashMap::new(),
+            instructions: HashMap::new(),
+            task_names: HashMap::new(),
+            classification_source: serde_json::Value::Null,
+        });
+    }
+    let (classes, classification_source) = match &a.plus_classification {
+        Some(path) => (Some(Classification::load(path)?), serde_json::json!(path)),
+        None => {
+            eprintln!("note: no --plus-classification: perturbation categories are parsed from the task names (each LIBERO-Plus task perturbs one dimension); pass LIBERO-Plus's task_classification.json to use the official file");
+            (None, serde_json::json!("task names"))
+        }
+    };
+    eprintln!("listing LIBERO-Plus tasks…");
+    let e = plus::list_episodes(
+        setup,
+        a.plus_suites.as_deref(),
+        a.tasks.as_deref(),
+        classes.as_ref(),
+    )?;
+    Ok(Selection {
+        episodes: e.keys,
+        categories: e.categories,
+        instructions: e.instructions,
+        task_names: e.names,
+        classification_source,
+    })
+}
+
+/// The size to render at: as the training data was made (its stored size, resized to the
+/// model's), or LIBERO-Plus's evaluation size.
+fn render_size_for(plus: bool, policy: &Policy, ckpt: &Path) -> Option<usize> {
+    let model_size = policy.config().image_size;
+    if plus {
+        // LIBERO-Plus's sensor-noise code needs 256 px (fog) / ≥ 224 (glass blur): render at
+        // its evaluation size; the policy resizes to the model's.
+        return Some(PLUS_IMAGE_SIZE);
+    }
+    match policy.training_image_size() {
+        Some(n) => {
+            if n != model_size {
+                eprintln!(
+                    "rendering at {n} px, the size of the training images (the model resizes to {model_size})"
+                );
+            }
+            Some(n)
+        }
+        None => {
+            eprintln!(
+                "warning: {} does not record the size of its training images; rendering at the model's {model_size} px, which differs from training if its data was stored at another size",
+                ckpt.display()
+            );
+            None
+        }
+    }
+}
+
+/// Loads the policy and runs the pending episodes with a progress bar, until done or Ctrl-C.
+fn run_pending(
+    a: &EvalArgs,
+    ckpt: &Path,
+    plus: bool,
+    setup: &WorkerSetup,
+    sel: Selection,
+    pending: Vec<EpisodeKey>,
+    log: EpisodeLog,
+) -> Result<()> {
+    let policy = Policy::from_checkpoint(ckpt, &candle_core::Device::Cpu)
+        .with_context(|| format!("loading checkpoint {}", ckpt.display()))?;
+    let render_size = render_size_for(plus, &policy, ckpt);
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;
+    }
+    let bar = ProgressBar::new(pending.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes, ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let progress = Bar {
+        bar,
+        done: Mutex::new((0, 0)),
+    };
+    let settings = EvalSettings {
+        episodes: pending,
+        workers: a.workers,
+        settle_steps: a.settle_steps,
+        max_steps: a.max_steps,
+        video: a.video,
+        video_dir: a.out.join("videos"),
+        seed: a.seed,
+        fault: a.inject_fault.map(|f| match f {
+            FaultArg::KillWorker => Fault::KillWorker,
+            FaultArg::HangWorker => Fault::HangWorker,
+        }),
+        categories: sel.categories,
+        task_names: sel.task_names,
+        language: if plus {
+            LanguageSource::PerTask(sel.instructions)
+        } else {
+            LanguageSource::TaskName
+        },
+        render_size,
+        robot_init_qpos: plus,
+    };
+    let log = Mutex::new(log);
+    let r = eval::run(&policy, setup, &settings, &log, &progress, &stop);
+    progress.bar.finish();
+    r?;
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        eprintln!("interrupted: finished episodes are saved; re-run the same command to continue");
+    }
+    Ok(())
 }
 
 /// Summarises the records of `out` restricted to `episodes` (this command's selection).

@@ -46,6 +46,158 @@ enum Kind {
     Robot,
 }
 
+impl Kind {
+    /// The kind of an open demo file, from its `data@format`.
+    fn of(file: &LiberoFile, path: &Path) -> Result<Self, DatasetError> {
+        match file.format()? {
+            None => Ok(Kind::Libero),
+            Some(f) if f == robot_demos::FORMAT => Ok(Kind::Robot),
+            Some(f) => Err(DatasetError::Invalid(format!(
+                "{}: unknown demo file format {f:?} (data@format); the trainer reads LIBERO files (no format) and {:?}",
+                path.display(),
+                robot_demos::FORMAT
+            ))),
+        }
+    }
+
+    /// The command that makes the labels of `path` afresh (into `dir`).
+    fn rerun(self, path: &Path, dir: &Path) -> String {
+        match self {
+            Kind::Libero => format!(
+                "`fram-label libero {} --out {}`",
+                path.display(),
+                dir.display()
+            ),
+            Kind::Robot => "`fram-label mcap` on the recording it came from".to_string(),
+        }
+    }
+
+    /// Demo `n`'s flat actions, their width, its pose hash, and the offset of its first action
+    /// relative to its observations.
+    fn actions(
+        self,
+        file: &LiberoFile,
+        n: &str,
+    ) -> Result<(Vec<f64>, usize, u64, usize), DatasetError> {
+        match self {
+            Kind::Libero => {
+                let poses = file.read_poses(n)?;
+                let actions: Vec<f64> = poses.actions.iter().flatten().copied().collect();
+                let offset = match file.obs_alignment(n)? {
+                    ObsAlignment::BeforeAction => 0,
+                    ObsAlignment::AfterAction => 1,
+                };
+                Ok((actions, 7, poses.pose_hash(), offset))
+            }
+            Kind::Robot => {
+                let (a, c, h) = robot_demos::read_actions(file, n)?;
+                Ok((a, c, h, 0))
+            }
+        }
+    }
+
+    /// The file's language instruction.
+    fn instruction(self, file: &LiberoFile) -> Result<String, DatasetError> {
+        Ok(match self {
+            Kind::Libero => task::instruction(file)?,
+            Kind::Robot => file.language_instruction()?,
+        })
+    }
+}
+
+/// One demo file with its label file (in `labels_dir`, else beside it), every check of
+/// [`Dataset::open`] applied.
+fn open_source(
+    path: &Path,
+    labels_dir: Option<&Path>,
+    expect: &Expect,
+    val_per_task: usize,
+) -> Result<Source, DatasetError> {
+    let file = LiberoFile::open(path)?;
+    let kind = Kind::of(&file, path)?;
+    let dir = labels_dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| path.parent().unwrap_or(Path::new(".")).to_path_buf());
+    let lpath = output_path(&dir, path);
+    let rerun = kind.rerun(path, &dir);
+    let stale = |reason: String| DatasetError::Stale {
+        labels: lpath.display().to_string(),
+        reason,
+        rerun: rerun.clone(),
+    };
+    if !lpath.is_file() {
+        return Err(stale("label file not found".into()));
+    }
+    let reader = LabelReader::open(&lpath)?;
+    let h = reader.header().clone();
+    if h.k != expect.k || h.h != expect.horizon {
+        return Err(stale(format!(
+            "labels have K={}, H={}; the model needs K={}, H={}",
+            h.k, h.h, expect.k, expect.horizon
+        )));
+    }
+    if h.views != expect.views {
+        return Err(stale(format!(
+            "labels are for views {:?}; the model has {:?}",
+            h.views, expect.views
+        )));
+    }
+    let names = file.demo_names();
+    if names.len() <= val_per_task {
+        return Err(DatasetError::Invalid(format!(
+            "{}: {} demos cannot give {val_per_task} validation demos and still train (lower train.val_episodes_per_task)",
+            path.display(),
+            names.len()
+        )));
+    }
+    let mut demos = Vec::with_capacity(names.len());
+    let mut hashes = Vec::with_capacity(names.len());
+    for n in &names {
+        let (actions, cols, hash, action_offset) = kind.actions(&file, n)?;
+        let frames = actions.len() / cols;
+        if cols != expect.action_dim || frames == 0 {
+            return Err(DatasetError::Invalid(format!(
+                "{}: data/{n}/actions are not {}-D (found {cols} columns; the model's action_dim is {})",
+                path.display(),
+                expect.action_dim,
+                expect.action_dim
+            )));
+        }
+        let labels = reader.read_demo(n)?;
+        if labels.frames != frames {
+            return Err(stale(format!(
+                "{n} has {} labelled frames but {frames} in the demo file",
+                labels.frames
+            )));
+        }
+        let width = labels.state.len() / labels.frames.max(1);
+        if width != expect.state_dim {
+            return Err(DatasetError::Invalid(format!(
+                "{}: data/{n}: labels carry a {width}-D state; the model expects {} (state_dim)",
+                lpath.display(),
+                expect.state_dim
+            )));
+        }
+        hashes.push(hash);
+        demos.push(Demo {
+            name: n.clone(),
+            frames,
+            actions,
+            action_dim: cols,
+            action_offset,
+            labels,
+        });
+    }
+    if let Some(reason) = staleness(&h, path, Some(combine_hashes(&hashes)))? {
+        return Err(stale(reason));
+    }
+    Ok(Source {
+        instruction: kind.instruction(&file)?,
+        file,
+        demos,
+    })
+}
+
 /// What a batch needs of one demo.
 struct Demo {
     name: String,
@@ -127,119 +279,9 @@ impl Dataset {
         let mut sources = Vec::with_capacity(files.len());
         let (mut train, mut val) = (Vec::new(), Vec::new());
         for (si, path) in files.iter().enumerate() {
-            let file = LiberoFile::open(path)?;
-            let kind = match file.format()? {
-                None => Kind::Libero,
-                Some(f) if f == robot_demos::FORMAT => Kind::Robot,
-                Some(f) => {
-                    return Err(DatasetError::Invalid(format!(
-                        "{}: unknown demo file format {f:?} (data@format); the trainer reads LIBERO files (no format) and {:?}",
-                        path.display(),
-                        robot_demos::FORMAT
-                    )))
-                }
-            };
-            let dir = labels_dir
-                .map(Path::to_path_buf)
-                .unwrap_or_else(|| path.parent().unwrap_or(Path::new(".")).to_path_buf());
-            let lpath = output_path(&dir, path);
-            let rerun = match kind {
-                Kind::Libero => format!(
-                    "`fram-label libero {} --out {}`",
-                    path.display(),
-                    dir.display()
-                ),
-                Kind::Robot => "`fram-label mcap` on the recording it came from".to_string(),
-            };
-            let stale = |reason: String| DatasetError::Stale {
-                labels: lpath.display().to_string(),
-                reason,
-                rerun: rerun.clone(),
-            };
-            if !lpath.is_file() {
-                return Err(stale("label file not found".into()));
-            }
-            let reader = LabelReader::open(&lpath)?;
-            let h = reader.header().clone();
-            if h.k != expect.k || h.h != expect.horizon {
-                return Err(stale(format!(
-                    "labels have K={}, H={}; the model needs K={}, H={}",
-                    h.k, h.h, expect.k, expect.horizon
-                )));
-            }
-            if h.views != expect.views {
-                return Err(stale(format!(
-                    "labels are for views {:?}; the model has {:?}",
-                    h.views, expect.views
-                )));
-            }
-            let names = file.demo_names();
-            if names.len() <= val_per_task {
-                return Err(DatasetError::Invalid(format!(
-                    "{}: {} demos cannot give {val_per_task} validation demos and still train (lower train.val_episodes_per_task)",
-                    path.display(),
-                    names.len()
-                )));
-            }
-            let mut loaded = Vec::with_capacity(names.len());
-            let mut hashes = Vec::with_capacity(names.len());
-            for n in &names {
-                // Flat actions with their width, and the demo's pose hash.
-                let (actions, cols, hash, action_offset) = match kind {
-                    Kind::Libero => {
-                        let poses = file.read_poses(n)?;
-                        let actions: Vec<f64> = poses.actions.iter().flatten().copied().collect();
-                        let offset = match file.obs_alignment(n)? {
-                            ObsAlignment::BeforeAction => 0,
-                            ObsAlignment::AfterAction => 1,
-                        };
-                        (actions, 7, poses.pose_hash(), offset)
-                    }
-                    Kind::Robot => {
-                        let (a, c, h) = robot_demos::read_actions(&file, n)?;
-                        (a, c, h, 0)
-                    }
-                };
-                let frames = actions.len() / cols;
-                if cols != expect.action_dim || frames == 0 {
-                    return Err(DatasetError::Invalid(format!(
-                        "{}: data/{n}/actions are not {}-D (found {cols} columns; the model's action_dim is {})",
-                        path.display(),
-                        expect.action_dim,
-                        expect.action_dim
-                    )));
-                }
-                let labels = reader.read_demo(n)?;
-                if labels.frames != frames {
-                    return Err(stale(format!(
-                        "{n} has {} labelled frames but {frames} in the demo file",
-                        labels.frames
-                    )));
-                }
-                let width = labels.state.len() / labels.frames.max(1);
-                if width != expect.state_dim {
-                    return Err(DatasetError::Invalid(format!(
-                        "{}: data/{n}: labels carry a {width}-D state; the model expects {} (state_dim)",
-                        lpath.display(),
-                        expect.state_dim
-                    )));
-                }
-                hashes.push(hash);
-                loaded.push(Demo {
-                    name: n.clone(),
-                    frames,
-                    actions,
-                    action_dim: cols,
-                    action_offset,
-                    labels,
-                });
-            }
-            let hash = combine_hashes(&hashes);
-            if let Some(reason) = staleness(&h, path, Some(hash))? {
-                return Err(stale(reason));
-            }
-            let n_train = loaded.len() - val_per_task;
-            for (di, d) in loaded.iter().enumerate() {
+            let source = open_source(path, labels_dir, expect, val_per_task)?;
+            let n_train = source.demos.len() - val_per_task;
+            for (di, d) in source.demos.iter().enumerate() {
                 let dest = if di < n_train { &mut train } else { &mut val };
                 for t in 0..d.frames.saturating_sub(d.action_offset) {
                     dest.push(SampleRef {
@@ -249,15 +291,7 @@ impl Dataset {
                     });
                 }
             }
-            let instruction = match kind {
-                Kind::Libero => task::instruction(&file)?,
-                Kind::Robot => file.language_instruction()?,
-            };
-            sources.push(Source {
-                instruction,
-                file,
-                demos: loaded,
-            });
+            sources.push(source);
         }
         let norm = normalization_of(&sources, &train, expect);
         let native_size = native_image_size(&sources, expect.views)?;

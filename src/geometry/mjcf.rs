@@ -108,67 +108,109 @@ struct Compiler {
     eulerseq: Vec<char>,
 }
 
+/// The `<compiler>` settings the poses depend on, refusing what the parser does not follow
+/// (`<include>`, defaults that set camera or site poses).
+fn read_compiler(
+    root: roxmltree::Node,
+    line: &dyn Fn(roxmltree::Node) -> u32,
+) -> Result<Compiler, MjcfError> {
+    let mut compiler = Compiler {
+        radians: false, // MuJoCo's default angle unit is degrees.
+        eulerseq: vec!['x', 'y', 'z'],
+    };
+    for el in root.descendants().filter(|n| n.is_element()) {
+        match el.tag_name().name() {
+            "include" => {
+                return Err(MjcfError::Unsupported {
+                    line: line(el),
+                    what: "<include> (pass the fully expanded model)".into(),
+                })
+            }
+            "compiler" => {
+                if let Some(a) = el.attribute("angle") {
+                    compiler.radians = match a {
+                        "radian" => true,
+                        "degree" => false,
+                        _ => return Err(bad(line(el), el, "angle", a, "expected radian|degree")),
+                    };
+                }
+                if let Some(s) = el.attribute("eulerseq") {
+                    let seq: Vec<char> = s.chars().collect();
+                    if seq.len() != 3 || !seq.iter().all(|c| "xyzXYZ".contains(*c)) {
+                        return Err(bad(line(el), el, "eulerseq", s, "expected 3 of xyzXYZ"));
+                    }
+                    compiler.eulerseq = seq;
+                }
+            }
+            "default" => {
+                for d in el.children().filter(|n| n.is_element()) {
+                    let tag = d.tag_name().name();
+                    let sets_pose = [
+                        "pos",
+                        "quat",
+                        "axisangle",
+                        "euler",
+                        "xyaxes",
+                        "zaxis",
+                        "fovy",
+                    ]
+                    .iter()
+                    .any(|a| d.attribute(*a).is_some());
+                    if (tag == "camera" || tag == "site") && sets_pose {
+                        return Err(MjcfError::Unsupported {
+                            line: line(d),
+                            what: format!("a <default> that sets the pose or fovy of a {tag}"),
+                        });
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(compiler)
+}
+
+/// A fixed camera's fovy (degrees; MuJoCo's default 45), refusing other intrinsics.
+fn camera_fovy(el: roxmltree::Node, ln: u32) -> Result<f64, MjcfError> {
+    if let Some(mode) = el.attribute("mode") {
+        if mode != "fixed" {
+            return Err(MjcfError::Unsupported {
+                line: ln,
+                what: format!("camera mode=\"{mode}\" (only fixed cameras)"),
+            });
+        }
+    }
+    for a in [
+        "focal",
+        "focalpixel",
+        "sensorsize",
+        "principal",
+        "principalpixel",
+    ] {
+        if el.attribute(a).is_some() {
+            return Err(MjcfError::Unsupported {
+                line: ln,
+                what: format!("camera intrinsics from '{a}' (only fovy)"),
+            });
+        }
+    }
+    let Some(f) = el.attribute("fovy") else {
+        return Ok(45.0);
+    };
+    let v = floats::<1>(el, ln, "fovy", f)?[0];
+    if !(v > 0.0 && v < 180.0) {
+        return Err(bad(ln, el, "fovy", f, "must be in (0, 180) degrees"));
+    }
+    Ok(v)
+}
+
 impl Mjcf {
     /// Parse an MJCF document.
     pub fn parse(xml: &str) -> Result<Self, MjcfError> {
         let doc = roxmltree::Document::parse(xml)?;
         let root = doc.root_element();
         let line = |n: roxmltree::Node| doc.text_pos_at(n.range().start).row;
-        let mut compiler = Compiler {
-            radians: false, // MuJoCo's default angle unit is degrees.
-            eulerseq: vec!['x', 'y', 'z'],
-        };
-        for el in root.descendants().filter(|n| n.is_element()) {
-            match el.tag_name().name() {
-                "include" => {
-                    return Err(MjcfError::Unsupported {
-                        line: line(el),
-                        what: "<include> (pass the fully expanded model)".into(),
-                    })
-                }
-                "compiler" => {
-                    if let Some(a) = el.attribute("angle") {
-                        compiler.radians = match a {
-                            "radian" => true,
-                            "degree" => false,
-                            _ => {
-                                return Err(bad(line(el), el, "angle", a, "expected radian|degree"))
-                            }
-                        };
-                    }
-                    if let Some(s) = el.attribute("eulerseq") {
-                        let seq: Vec<char> = s.chars().collect();
-                        if seq.len() != 3 || !seq.iter().all(|c| "xyzXYZ".contains(*c)) {
-                            return Err(bad(line(el), el, "eulerseq", s, "expected 3 of xyzXYZ"));
-                        }
-                        compiler.eulerseq = seq;
-                    }
-                }
-                "default" => {
-                    for d in el.children().filter(|n| n.is_element()) {
-                        let tag = d.tag_name().name();
-                        let sets_pose = [
-                            "pos",
-                            "quat",
-                            "axisangle",
-                            "euler",
-                            "xyaxes",
-                            "zaxis",
-                            "fovy",
-                        ]
-                        .iter()
-                        .any(|a| d.attribute(*a).is_some());
-                        if (tag == "camera" || tag == "site") && sets_pose {
-                            return Err(MjcfError::Unsupported {
-                                line: line(d),
-                                what: format!("a <default> that sets the pose or fovy of a {tag}"),
-                            });
-                        }
-                    }
-                }
-                _ => {}
-            }
-        }
+        let compiler = read_compiler(root, &line)?;
         let world = root
             .children()
             .find(|n| n.has_tag_name("worldbody"))
@@ -198,38 +240,11 @@ impl Mjcf {
             };
             let ln = line(el);
             let local = local_pose(el, ln, &compiler)?;
-            let mut fovy = 45.0;
-            if kind == Kind::Camera {
-                if let Some(mode) = el.attribute("mode") {
-                    if mode != "fixed" {
-                        return Err(MjcfError::Unsupported {
-                            line: ln,
-                            what: format!("camera mode=\"{mode}\" (only fixed cameras)"),
-                        });
-                    }
-                }
-                for a in [
-                    "focal",
-                    "focalpixel",
-                    "sensorsize",
-                    "principal",
-                    "principalpixel",
-                ] {
-                    if el.attribute(a).is_some() {
-                        return Err(MjcfError::Unsupported {
-                            line: ln,
-                            what: format!("camera intrinsics from '{a}' (only fovy)"),
-                        });
-                    }
-                }
-                if let Some(f) = el.attribute("fovy") {
-                    let v = floats::<1>(el, ln, "fovy", f)?[0];
-                    if !(v > 0.0 && v < 180.0) {
-                        return Err(bad(ln, el, "fovy", f, "must be in (0, 180) degrees"));
-                    }
-                    fovy = v;
-                }
-            }
+            let fovy = if kind == Kind::Camera {
+                camera_fovy(el, ln)?
+            } else {
+                45.0
+            };
             let moves = kind == Kind::Body
                 && (el.attribute("mocap") == Some("true")
                     || el

@@ -663,6 +663,85 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> McapJobError + '_ {
     }
 }
 
+/// Each arm's camera model for the square crop of `image_size` the training data stores.
+fn lens_models(
+    arms: &[Arm],
+    data: &[ArmData],
+    image_size: usize,
+    file: &str,
+) -> Result<Vec<CameraModel>, McapJobError> {
+    arms.iter()
+        .zip(data)
+        .map(|(arm, d)| {
+            let (cam, _) = d.info.as_ref().expect("checked in scan");
+            cam.centre_square(image_size)
+                .map_err(|e| McapJobError::Camera {
+                    file: file.to_string(),
+                    topic: arm.spec.camera.info_topic.clone(),
+                    message: e.to_string(),
+                })
+        })
+        .collect()
+}
+
+/// The demo file's provenance: the instruction, the views, the recording and the layout file.
+fn file_info(
+    input: &Path,
+    layout_path: &Path,
+    image_size: usize,
+    instruction: &str,
+    views: &[String],
+) -> Result<FileInfo, McapJobError> {
+    let abs_input = std::fs::canonicalize(input).map_err(io(input))?;
+    let layout_text = std::fs::read_to_string(layout_path).map_err(io(layout_path))?;
+    Ok(FileInfo {
+        instruction: instruction.to_string(),
+        views: views.to_vec(),
+        source: input
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        source_path: abs_input.display().to_string(),
+        layout: layout_text,
+        image_size,
+    })
+}
+
+/// Adds the demos to the writer: per arm, (image ordinal) → every (demo, frame) that shows it,
+/// and the number of images to write.
+#[allow(clippy::type_complexity)]
+fn add_demos(
+    w: &mut RobotDemosWriter,
+    built: &[Built],
+    arms: usize,
+) -> Result<(Vec<HashMap<usize, Vec<(usize, usize)>>>, u64), McapJobError> {
+    let mut targets: Vec<HashMap<usize, Vec<(usize, usize)>>> = vec![HashMap::new(); arms];
+    let mut n_images = 0u64;
+    for b in built {
+        let di = w.add_demo(&b.demo)?;
+        for (t, per) in b.images.iter().enumerate() {
+            for (a, o) in per.iter().enumerate() {
+                targets[a].entry(*o).or_default().push((di, t));
+                n_images += 1;
+            }
+        }
+    }
+    Ok((targets, n_images))
+}
+
+/// Per view, the fraction of frames whose label is valid.
+fn valid_fractions(built: &[Built], views: usize) -> Vec<f64> {
+    (0..views)
+        .map(|v| {
+            let (ok, n) = built.iter().fold((0usize, 0usize), |(ok, n), b| {
+                let m = &b.labels.views[v].valid;
+                (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
+            });
+            ok as f64 / n.max(1) as f64
+        })
+        .collect()
+}
+
 /// Label one recording into `out_dir`.
 pub fn label_recording(
     input: &Path,
@@ -689,44 +768,34 @@ pub fn label_recording(
     let file = input.display().to_string();
     check_types(&rec, arms)?;
     let (data, truncated) = scan(&rec, layout, arms, progress)?;
+    // The frames of the timeline camera (the layout's, else the first arm's) set the clock.
     let tl = layout
         .timeline
         .as_ref()
         .and_then(|v| arms.iter().position(|a| &a.spec.view == v))
         .unwrap_or(0);
     let timeline: Vec<i64> = data[tl].images.iter().map(|(t, _)| *t).collect();
-    let lenses: Vec<CameraModel> = arms
-        .iter()
-        .zip(&data)
-        .map(|(arm, d)| {
-            let (cam, _) = d.info.as_ref().expect("checked in scan");
-            cam.centre_square(layout.image_size)
-                .map_err(|e| McapJobError::Camera {
-                    file: file.clone(),
-                    topic: arm.spec.camera.info_topic.clone(),
-                    message: e.to_string(),
-                })
-        })
-        .collect::<Result<_, _>>()?;
+    let lenses = lens_models(arms, &data, layout.image_size, &file)?;
 
     let frames = resample(layout, arms, &data, &timeline);
     let ok: Vec<bool> = frames.iter().map(Result::is_ok).collect();
     let kept = segments(&ok, 2);
     let dropped = dropped_runs(&frames, &kept, &timeline);
     if kept.is_empty() {
-        let why = dropped
-            .first()
-            .map_or("the timeline camera has no frames".to_string(), |d| {
-                d.reason.clone()
-            });
+        let why = dropped.first().map_or_else(
+            || "the timeline camera has no frames".to_string(),
+            |d| d.reason.clone(),
+        );
         return Err(McapJobError::NoFrames { file, why });
     }
+    // The recording's own instruction (its `instruction` metadata), else the layout's.
     let instruction = rec
         .metadata("instruction")
         .and_then(|m| m.get("instruction").cloned())
         .filter(|s| !s.trim().is_empty())
         .unwrap_or_else(|| layout.instruction.clone());
 
+    // One demo per kept segment, built in parallel.
     let built: Vec<Built> = kept
         .par_iter()
         .enumerate()
@@ -735,8 +804,9 @@ pub fn label_recording(
                 .iter()
                 .map(|x| x.clone().unwrap_or_default())
                 .collect();
+            let name = format!("demo_{i}");
             build_demo(
-                &format!("demo_{i}"),
+                &name,
                 &f,
                 &timeline[r.clone()],
                 arms,
@@ -749,32 +819,9 @@ pub fn label_recording(
 
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let views: Vec<String> = arms.iter().map(|a| a.spec.view.clone()).collect();
-    let abs_input = std::fs::canonicalize(input).map_err(io(input))?;
-    let layout_text = std::fs::read_to_string(layout_path).map_err(io(layout_path))?;
-    let info = FileInfo {
-        instruction: instruction.clone(),
-        views: views.clone(),
-        source: input
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        source_path: abs_input.display().to_string(),
-        layout: layout_text,
-        image_size: layout.image_size,
-    };
+    let info = file_info(input, layout_path, layout.image_size, &instruction, &views)?;
     let mut w = RobotDemosWriter::create(&demos_path, &info)?;
-    // (arm, ordinal) → every (demo, frame) that shows it.
-    let mut targets: Vec<HashMap<usize, Vec<(usize, usize)>>> = vec![HashMap::new(); arms.len()];
-    let mut n_images = 0u64;
-    for b in &built {
-        let di = w.add_demo(&b.demo)?;
-        for (t, per) in b.images.iter().enumerate() {
-            for (a, o) in per.iter().enumerate() {
-                targets[a].entry(*o).or_default().push((di, t));
-                n_images += 1;
-            }
-        }
-    }
+    let (targets, n_images) = add_demos(&mut w, &built, arms.len())?;
     write_images(
         &rec,
         arms,
@@ -799,15 +846,7 @@ pub fn label_recording(
     };
     removed_temporaries.extend(removed);
     let frames_total = built.iter().map(|b| b.labels.frames).sum();
-    let valid_fraction = (0..views.len())
-        .map(|v| {
-            let (ok, n) = built.iter().fold((0usize, 0usize), |(ok, n), b| {
-                let m = &b.labels.views[v].valid;
-                (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
-            });
-            ok as f64 / n.max(1) as f64
-        })
-        .collect();
+    let valid_fraction = valid_fractions(&built, views.len());
     Ok(McapSummary {
         input: input.to_path_buf(),
         demos_file: demos_path,

@@ -14,6 +14,8 @@
 //!   that makes every evaluation state look out of distribution.
 use serde::{Deserialize, Serialize};
 
+use crate::util::invalid::Invalid;
+
 /// Floor of σ for action dimensions (robot units per step; UR5e moves ≈ 1e-3 m per 30 Hz frame).
 pub const ACTION_STD_FLOOR: f64 = 1e-4;
 /// Floor of σ for state dimensions (metres, unitless rot6d, metres of gripper opening).
@@ -156,11 +158,11 @@ impl Normalization {
     }
 
     /// A message when these statistics cannot serve a model of these widths.
-    pub fn check(&self, action_dim: usize, state_dim: usize) -> Result<(), String> {
+    pub fn check(&self, action_dim: usize, state_dim: usize) -> Result<(), Invalid> {
         if self.method != METHOD {
-            return Err(format!(
-                "normalization method {:?} is not {METHOD:?}",
-                self.method
+            return Err(Invalid::new(
+                "method",
+                format!("normalization method {:?} is not {METHOD:?}", self.method),
             ));
         }
         let ok = |s: &DimStats, d: usize| {
@@ -170,13 +172,15 @@ impl Normalization {
                 && s.mean.iter().all(|x| x.is_finite())
         };
         if !ok(&self.action, action_dim) {
-            return Err(format!(
-                "action statistics are not {action_dim} finite (mean, std > 0) pairs"
+            return Err(Invalid::new(
+                "action",
+                format!("action statistics are not {action_dim} finite (mean, std > 0) pairs"),
             ));
         }
         if !ok(&self.state, state_dim) {
-            return Err(format!(
-                "state statistics are not {state_dim} finite (mean, std > 0) pairs"
+            return Err(Invalid::new(
+                "state",
+                format!("state statistics are not {state_dim} finite (mean, std > 0) pairs"),
             ));
         }
         Ok(())
@@ -230,8 +234,12 @@ mod tests {
     fn check_names_what_is_wrong() {
         let n = Normalization::identity(7, 10);
         assert!(n.check(7, 10).is_ok());
-        assert!(n.check(14, 10).unwrap_err().contains("action statistics"));
-        assert!(n.check(7, 20).unwrap_err().contains("state statistics"));
+        let e = n.check(14, 10).unwrap_err();
+        assert_eq!(e.setting, "action");
+        assert!(e.message.contains("action statistics"));
+        let e = n.check(7, 20).unwrap_err();
+        assert_eq!(e.setting, "state");
+        assert!(e.to_string().contains("state statistics"));
         let mut bad = n.clone();
         bad.state.std[2] = 0.0;
         assert!(bad.check(7, 10).is_err());

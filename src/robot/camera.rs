@@ -548,175 +548,198 @@ impl std::fmt::Debug for V4l2Camera {
 
 const BUFFERS: u32 = 4;
 
+fn format_error(device: &Path, message: String) -> CameraError {
+    CameraError::Format {
+        device: device.to_path_buf(),
+        message,
+    }
+}
+
+fn ioctl_error(device: &Path, ioctl: &'static str) -> impl FnOnce(std::io::Error) -> CameraError {
+    let device = device.to_path_buf();
+    move |source| CameraError::Ioctl {
+        device,
+        ioctl,
+        source,
+    }
+}
+
+/// The device node, opened read-write, non-blocking, close-on-exec.
+fn open_device(device: &Path) -> Result<std::os::fd::OwnedFd, CameraError> {
+    use std::os::fd::{FromRawFd, OwnedFd};
+    use std::os::unix::ffi::OsStrExt;
+    let open_error = |source| CameraError::Open {
+        device: device.to_path_buf(),
+        source,
+    };
+    let c_path = std::ffi::CString::new(device.as_os_str().as_bytes()).map_err(|_| {
+        open_error(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "the path contains a NUL byte",
+        ))
+    })?;
+    // SAFETY: a valid NUL-terminated path; the returned descriptor is owned below.
+    let raw = unsafe {
+        libc::open(
+            c_path.as_ptr(),
+            libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC,
+        )
+    };
+    if raw < 0 {
+        return Err(open_error(std::io::Error::last_os_error()));
+    }
+    // SAFETY: `raw` is a freshly opened descriptor nothing else owns.
+    Ok(unsafe { OwnedFd::from_raw_fd(raw) })
+}
+
+/// The card's name, once the node is known to be a V4L2 video capture node with streaming I/O.
+fn query_capture(device: &Path, fdn: libc::c_int) -> Result<String, CameraError> {
+    let mut cap: sys::Capability = zeroed();
+    // SAFETY: VIDIOC_QUERYCAP takes a `struct v4l2_capability`.
+    if let Err(source) = unsafe { ioctl(fdn, sys::VIDIOC_QUERYCAP, &mut cap) } {
+        return Err(match source.raw_os_error() {
+            Some(libc::ENOTTY) | Some(libc::EINVAL) => CameraError::NotV4l2 {
+                device: device.to_path_buf(),
+                source,
+            },
+            _ => ioctl_error(device, "VIDIOC_QUERYCAP")(source),
+        });
+    }
+    let card = c_string(&cap.card);
+    let caps = if cap.capabilities & sys::CAP_DEVICE_CAPS != 0 {
+        cap.device_caps
+    } else {
+        cap.capabilities
+    };
+    if caps & sys::CAP_VIDEO_CAPTURE == 0 {
+        return Err(CameraError::NotCapture {
+            device: device.to_path_buf(),
+            message: format!(
+                "{card} ({}): this node has no video capture (V4L2_CAP_VIDEO_CAPTURE, capabilities 0x{caps:08x}); a UVC camera's second node is its metadata node, try the other /dev/video*",
+                c_string(&cap.driver)
+            ),
+        });
+    }
+    if caps & sys::CAP_STREAMING == 0 {
+        return Err(CameraError::NotCapture {
+            device: device.to_path_buf(),
+            message: format!(
+                "{card}: no streaming I/O (V4L2_CAP_STREAMING, capabilities 0x{caps:08x})"
+            ),
+        });
+    }
+    Ok(card)
+}
+
+/// Sets the format: MJPEG preferred, YUYV otherwise, at exactly the requested size.
+fn choose_format(
+    device: &Path,
+    fdn: libc::c_int,
+    card: &str,
+    width: u32,
+    height: u32,
+) -> Result<(PixelFormat, sys::PixFormat), CameraError> {
+    let mut offered = Vec::new();
+    for (fourcc, kind) in [
+        (sys::PIX_FMT_MJPEG, PixelFormat::Mjpeg),
+        (sys::PIX_FMT_YUYV, PixelFormat::Yuyv),
+    ] {
+        let mut f: sys::Format = zeroed();
+        f.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
+        f.fmt.pix = sys::PixFormat {
+            width,
+            height,
+            pixelformat: fourcc,
+            field: sys::FIELD_ANY,
+            ..zeroed()
+        };
+        // SAFETY: VIDIOC_S_FMT takes a `struct v4l2_format`.
+        match unsafe { ioctl(fdn, sys::VIDIOC_S_FMT, &mut f) } {
+            Ok(()) => {}
+            Err(e) if e.raw_os_error() == Some(libc::EINVAL) => continue,
+            Err(e) => return Err(ioctl_error(device, "VIDIOC_S_FMT")(e)),
+        }
+        // SAFETY: the driver filled in the `pix` member for a video capture format.
+        let pix = unsafe { f.fmt.pix };
+        if pix.pixelformat != fourcc {
+            offered.push(fourcc_name(pix.pixelformat));
+            continue;
+        }
+        if (pix.width, pix.height) != (width, height) {
+            offered.push(format!(
+                "{} at {}×{}",
+                fourcc_name(fourcc),
+                pix.width,
+                pix.height
+            ));
+            continue;
+        }
+        return Ok((kind, pix));
+    }
+    Err(format_error(
+        device,
+        format!(
+            "{card} offers neither MJPEG nor YUYV at {width}×{height} (VIDIOC_S_FMT gave: {})",
+            if offered.is_empty() {
+                "nothing".to_string()
+            } else {
+                offered.join(", ")
+            }
+        ),
+    ))
+}
+
+/// Asks for `fps`: the rate the driver set, or `None` for a driver without rate control (it
+/// streams at its own rate).
+fn set_frame_rate(device: &Path, fdn: libc::c_int, fps: u32) -> Result<Option<f64>, CameraError> {
+    let mut parm: sys::StreamParm = zeroed();
+    parm.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
+    parm.parm.capture = sys::CaptureParm {
+        timeperframe: sys::Fract {
+            numerator: 1,
+            denominator: fps,
+        },
+        ..zeroed()
+    };
+    // SAFETY: VIDIOC_S_PARM takes a `struct v4l2_streamparm`.
+    match unsafe { ioctl(fdn, sys::VIDIOC_S_PARM, &mut parm) } {
+        Ok(()) => {
+            // SAFETY: the driver filled in the `capture` member for a capture stream.
+            let capture = unsafe { parm.parm.capture };
+            Ok((capture.capability & sys::CAP_TIMEPERFRAME != 0
+                && capture.timeperframe.numerator > 0)
+                .then(|| {
+                    f64::from(capture.timeperframe.denominator)
+                        / f64::from(capture.timeperframe.numerator)
+                }))
+        }
+        Err(e) if matches!(e.raw_os_error(), Some(libc::ENOTTY) | Some(libc::EINVAL)) => Ok(None),
+        Err(e) => Err(ioctl_error(device, "VIDIOC_S_PARM")(e)),
+    }
+}
+
 impl V4l2Camera {
     /// Open `device` (e.g. `/dev/video0`) for capture at exactly `width`×`height`, MJPEG if the
     /// camera offers it at that size, YUYV otherwise, at `fps` frames per second (the driver may
     /// pick the nearest rate it supports, or have no rate control: see [`fps`](Self::fps)), and
     /// start streaming.
     pub fn open(device: &Path, width: u32, height: u32, fps: u32) -> Result<Self, CameraError> {
-        use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
-        use std::os::unix::ffi::OsStrExt;
-
-        let dev = device.to_path_buf();
-        let format_err = |message: String| CameraError::Format {
-            device: dev.clone(),
-            message,
-        };
-        let ioctl_err = |ioctl: &'static str| {
-            let device = dev.clone();
-            move |source| CameraError::Ioctl {
-                device,
-                ioctl,
-                source,
-            }
-        };
+        use std::os::fd::AsRawFd;
         if width == 0 || height == 0 || fps == 0 {
-            return Err(format_err(format!(
-                "{width}×{height} at {fps} fps: width, height and fps must be positive"
-            )));
+            return Err(format_error(
+                device,
+                format!("{width}×{height} at {fps} fps: width, height and fps must be positive"),
+            ));
         }
-        let c_path = std::ffi::CString::new(device.as_os_str().as_bytes()).map_err(|_| {
-            CameraError::Open {
-                device: dev.clone(),
-                source: std::io::Error::new(
-                    std::io::ErrorKind::InvalidInput,
-                    "the path contains a NUL byte",
-                ),
-            }
-        })?;
-        // SAFETY: a valid NUL-terminated path; the returned descriptor is owned below.
-        let raw = unsafe {
-            libc::open(
-                c_path.as_ptr(),
-                libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC,
-            )
-        };
-        if raw < 0 {
-            return Err(CameraError::Open {
-                device: dev.clone(),
-                source: std::io::Error::last_os_error(),
-            });
-        }
-        // SAFETY: `raw` is a freshly opened descriptor nothing else owns.
-        let fd = unsafe { OwnedFd::from_raw_fd(raw) };
+        let fd = open_device(device)?;
         let fdn = fd.as_raw_fd();
-
-        let mut cap: sys::Capability = zeroed();
-        // SAFETY: VIDIOC_QUERYCAP takes a `struct v4l2_capability`.
-        if let Err(source) = unsafe { ioctl(fdn, sys::VIDIOC_QUERYCAP, &mut cap) } {
-            return Err(match source.raw_os_error() {
-                Some(libc::ENOTTY) | Some(libc::EINVAL) => CameraError::NotV4l2 {
-                    device: dev.clone(),
-                    source,
-                },
-                _ => ioctl_err("VIDIOC_QUERYCAP")(source),
-            });
-        }
-        let card = c_string(&cap.card);
-        let caps = if cap.capabilities & sys::CAP_DEVICE_CAPS != 0 {
-            cap.device_caps
-        } else {
-            cap.capabilities
-        };
-        if caps & sys::CAP_VIDEO_CAPTURE == 0 {
-            return Err(CameraError::NotCapture {
-                device: dev.clone(),
-                message: format!(
-                    "{card} ({}): this node has no video capture (V4L2_CAP_VIDEO_CAPTURE, capabilities 0x{caps:08x}); a UVC camera's second node is its metadata node, try the other /dev/video*",
-                    c_string(&cap.driver)
-                ),
-            });
-        }
-        if caps & sys::CAP_STREAMING == 0 {
-            return Err(CameraError::NotCapture {
-                device: dev.clone(),
-                message: format!(
-                    "{card}: no streaming I/O (V4L2_CAP_STREAMING, capabilities 0x{caps:08x})"
-                ),
-            });
-        }
-
-        // Format: MJPEG preferred, YUYV otherwise, at exactly the requested size.
-        let mut chosen = None;
-        let mut offered = Vec::new();
-        for (fourcc, kind) in [
-            (sys::PIX_FMT_MJPEG, PixelFormat::Mjpeg),
-            (sys::PIX_FMT_YUYV, PixelFormat::Yuyv),
-        ] {
-            let mut f: sys::Format = zeroed();
-            f.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
-            f.fmt.pix = sys::PixFormat {
-                width,
-                height,
-                pixelformat: fourcc,
-                field: sys::FIELD_ANY,
-                ..zeroed()
-            };
-            // SAFETY: VIDIOC_S_FMT takes a `struct v4l2_format`.
-            match unsafe { ioctl(fdn, sys::VIDIOC_S_FMT, &mut f) } {
-                Ok(()) => {}
-                Err(e) if e.raw_os_error() == Some(libc::EINVAL) => continue,
-                Err(e) => return Err(ioctl_err("VIDIOC_S_FMT")(e)),
-            }
-            // SAFETY: the driver filled in the `pix` member for a video capture format.
-            let pix = unsafe { f.fmt.pix };
-            if pix.pixelformat != fourcc {
-                offered.push(fourcc_name(pix.pixelformat));
-                continue;
-            }
-            if (pix.width, pix.height) != (width, height) {
-                offered.push(format!(
-                    "{} at {}×{}",
-                    fourcc_name(fourcc),
-                    pix.width,
-                    pix.height
-                ));
-                continue;
-            }
-            chosen = Some((kind, pix));
-            break;
-        }
-        let Some((format, pix)) = chosen else {
-            return Err(format_err(format!(
-                "{card} offers neither MJPEG nor YUYV at {width}×{height} (VIDIOC_S_FMT gave: {})",
-                if offered.is_empty() {
-                    "nothing".to_string()
-                } else {
-                    offered.join(", ")
-                }
-            )));
-        };
+        let card = query_capture(device, fdn)?;
+        let (format, pix) = choose_format(device, fdn, &card, width, height)?;
         let bytes_per_line = match pix.bytesperline as usize {
             0 => 2 * width as usize,
             n => n,
         };
-
-        let mut parm: sys::StreamParm = zeroed();
-        parm.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
-        parm.parm.capture = sys::CaptureParm {
-            timeperframe: sys::Fract {
-                numerator: 1,
-                denominator: fps,
-            },
-            ..zeroed()
-        };
-        // SAFETY: VIDIOC_S_PARM takes a `struct v4l2_streamparm`.
-        let actual_fps = match unsafe { ioctl(fdn, sys::VIDIOC_S_PARM, &mut parm) } {
-            Ok(()) => {
-                // SAFETY: the driver filled in the `capture` member for a capture stream.
-                let capture = unsafe { parm.parm.capture };
-                (capture.capability & sys::CAP_TIMEPERFRAME != 0
-                    && capture.timeperframe.numerator > 0)
-                    .then(|| {
-                        f64::from(capture.timeperframe.denominator)
-                            / f64::from(capture.timeperframe.numerator)
-                    })
-            }
-            // A driver without frame rate control streams at its own rate.
-            Err(e) if matches!(e.raw_os_error(), Some(libc::ENOTTY) | Some(libc::EINVAL)) => None,
-            Err(e) => return Err(ioctl_err("VIDIOC_S_PARM")(e)),
-        };
-
+        let actual_fps = set_frame_rate(device, fdn, fps)?;
         let mut req = sys::RequestBuffers {
             count: BUFFERS,
             type_: sys::BUF_TYPE_VIDEO_CAPTURE,
@@ -725,17 +748,19 @@ impl V4l2Camera {
         };
         // SAFETY: VIDIOC_REQBUFS takes a `struct v4l2_requestbuffers`.
         unsafe { ioctl(fdn, sys::VIDIOC_REQBUFS, &mut req) }
-            .map_err(ioctl_err("VIDIOC_REQBUFS"))?;
+            .map_err(ioctl_error(device, "VIDIOC_REQBUFS"))?;
         if req.count < 2 {
-            return Err(format_err(format!(
-                "VIDIOC_REQBUFS: the driver gave {} mmap buffers, at least 2 are needed",
-                req.count
-            )));
+            return Err(format_error(
+                device,
+                format!(
+                    "VIDIOC_REQBUFS: the driver gave {} mmap buffers, at least 2 are needed",
+                    req.count
+                ),
+            ));
         }
-
         let mut cam = V4l2Camera {
             name: format!("{} ({card})", device.display()),
-            device: dev.clone(),
+            device: device.to_path_buf(),
             format,
             width,
             height,
@@ -745,11 +770,27 @@ impl V4l2Camera {
             buffers: Vec::with_capacity(req.count as usize),
             fd,
         };
+        cam.map_buffers(req.count)?;
         for index in 0..req.count {
-            let mut b = cam.buffer_arg(index);
+            cam.queue(index)?;
+        }
+        let mut kind = sys::BUF_TYPE_VIDEO_CAPTURE as libc::c_int;
+        // SAFETY: VIDIOC_STREAMON takes an `int` buffer type.
+        unsafe { ioctl(fdn, sys::VIDIOC_STREAMON, &mut kind) }
+            .map_err(ioctl_error(device, "VIDIOC_STREAMON"))?;
+        cam.streaming = true;
+        Ok(cam)
+    }
+
+    /// Maps the driver's `count` capture buffers into [`Self::buffers`].
+    fn map_buffers(&mut self, count: u32) -> Result<(), CameraError> {
+        use std::os::fd::AsRawFd;
+        let fdn = self.fd.as_raw_fd();
+        for index in 0..count {
+            let mut b = self.buffer_arg(index);
             // SAFETY: VIDIOC_QUERYBUF takes a `struct v4l2_buffer`.
             unsafe { ioctl(fdn, sys::VIDIOC_QUERYBUF, &mut b) }
-                .map_err(ioctl_err("VIDIOC_QUERYBUF"))?;
+                .map_err(ioctl_error(&self.device, "VIDIOC_QUERYBUF"))?;
             let len = b.length as usize;
             // SAFETY: the driver filled in `m.offset` for an mmap buffer.
             let offset = unsafe { b.m.offset };
@@ -765,19 +806,13 @@ impl V4l2Camera {
                 )
             };
             if ptr == libc::MAP_FAILED {
-                return Err(ioctl_err("mmap")(std::io::Error::last_os_error()));
+                return Err(ioctl_error(&self.device, "mmap")(
+                    std::io::Error::last_os_error(),
+                ));
             }
-            cam.buffers.push(MappedBuffer { ptr, len });
+            self.buffers.push(MappedBuffer { ptr, len });
         }
-        for index in 0..req.count {
-            cam.queue(index)?;
-        }
-        let mut kind = sys::BUF_TYPE_VIDEO_CAPTURE as libc::c_int;
-        // SAFETY: VIDIOC_STREAMON takes an `int` buffer type.
-        unsafe { ioctl(fdn, sys::VIDIOC_STREAMON, &mut kind) }
-            .map_err(ioctl_err("VIDIOC_STREAMON"))?;
-        cam.streaming = true;
-        Ok(cam)
+        Ok(())
     }
 
     fn buffer_arg(&self, index: u32) -> sys::Buffer {

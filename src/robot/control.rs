@@ -13,6 +13,7 @@
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 use crate::robot::ProgramStatus;
+use crate::util::invalid::Invalid;
 
 /// Action floats per arm: Δp (3), Δr (3), gripper.
 pub const ACTION_PER_ARM: usize = 7;
@@ -36,12 +37,13 @@ pub struct Limits {
 
 impl Limits {
     /// Reject limits that cannot be honoured, naming the field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Invalid> {
         for i in 0..3 {
             let (lo, hi) = (self.workspace_min[i], self.workspace_max[i]);
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                return Err(format!(
-                    "workspace_min[{i}] = {lo} must be below workspace_max[{i}] = {hi}"
+                return Err(Invalid::new(
+                    format!("workspace_min[{i}]"),
+                    format!("workspace_min[{i}] = {lo} must be below workspace_max[{i}] = {hi}"),
                 ));
             }
         }
@@ -52,13 +54,19 @@ impl Limits {
             ("max_step_rotation", self.max_step_rotation),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{name} must be a positive number (got {v})"));
+                return Err(Invalid::new(
+                    name,
+                    format!("{name} must be a positive number (got {v})"),
+                ));
             }
         }
         if self.max_speed > 1.0 {
-            return Err(format!(
-                "max_speed {} m/s is above 1 m/s, the limit fram-deploy accepts",
-                self.max_speed
+            return Err(Invalid::new(
+                "max_speed",
+                format!(
+                    "max_speed {} m/s is above 1 m/s, the limit fram-deploy accepts",
+                    self.max_speed
+                ),
             ));
         }
         Ok(())
@@ -533,9 +541,13 @@ mod tests {
         let mut l = limits();
         assert!(l.validate().is_ok());
         l.max_speed = 2.0;
-        assert!(l.validate().unwrap_err().contains("max_speed"));
+        assert_eq!(l.validate().unwrap_err().setting, "max_speed");
         let mut l = limits();
         l.workspace_min[2] = 1.0;
-        assert!(l.validate().unwrap_err().contains("workspace_min[2]"));
+        assert!(l
+            .validate()
+            .unwrap_err()
+            .message
+            .contains("workspace_min[2]"));
     }
 }

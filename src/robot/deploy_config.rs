@@ -163,7 +163,7 @@ impl DeployConfig {
         for (i, a) in cfg.arms.iter().enumerate() {
             a.limits
                 .validate()
-                .map_err(|m| invalid(format!("arms[{i}].limits"), m))?;
+                .map_err(|e| invalid(format!("arms[{i}].limits"), e.message))?;
             match (&a.camera.device, &a.camera.replay) {
                 (Some(_), None) | (None, Some(_)) => {}
                 _ => {

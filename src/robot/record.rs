@@ -188,6 +188,57 @@ fn gripper_value(threshold: f64, closed: bool) -> f64 {
     }
 }
 
+/// An arm's joint-state topic: the layout's, or `/fram/<view>/joint_states`.
+fn joints_topic(a: &Arm) -> String {
+    a.spec
+        .joint_state_topic
+        .clone()
+        .unwrap_or_else(|| format!("/fram/{}/joint_states", a.spec.view))
+}
+
+/// Every (topic, type) of a recording of `arms`, deduplicated by topic: arms may share a topic
+/// of one type, never one topic of two types.
+fn wanted_topics(
+    arms: &[Arm],
+    arms_err: &dyn Fn(String) -> RecordError,
+) -> Result<Vec<(String, &'static str)>, RecordError> {
+    // Every (topic, type), deduplicated by topic: arms may share a topic of one type.
+    let mut wanted: Vec<(String, &'static str)> = Vec::new();
+    let mut want = |topic: &str, ty: &'static str| -> Result<(), RecordError> {
+        match wanted.iter().find(|(t, _)| t == topic) {
+            Some((_, other)) if *other != ty => Err(arms_err(format!(
+                "topic {topic} would hold both {other} and {ty}"
+            ))),
+            Some(_) => Ok(()),
+            None => {
+                wanted.push((topic.to_string(), ty));
+                Ok(())
+            }
+        }
+    };
+    let gripper_type = |a: &Arm| match a.spec.gripper.kind {
+        GripperType::Float64 => FLOAT64,
+        GripperType::Bool => BOOL,
+        GripperType::JointState => JOINT_STATE,
+    };
+    for a in arms {
+        let v = &a.spec.view;
+        want(&joints_topic(a), JOINT_STATE)?;
+        want(&a.spec.gripper.topic, gripper_type(a))?;
+        want(&a.spec.camera.image_topic, COMPRESSED_IMAGE)?;
+        want(&a.spec.camera.info_topic, CAMERA_INFO)?;
+        if let Some(t) = &a.spec.tcp_pose_topic {
+            want(t, POSE_STAMPED)?;
+        }
+        want(&format!("/fram/{v}/target"), POSE_STAMPED)?;
+        want(&format!("/fram/{v}/tcp"), POSE_STAMPED)?;
+        want(&format!("/fram/{v}/trajectory"), POSE_ARRAY)?;
+    }
+    want(EVENTS_TOPIC, STRING)?;
+
+    Ok(wanted)
+}
+
 impl SessionRecorder {
     /// Create the recording at `path` (an existing file is refused: [`McapWriteError::Exists`])
     /// with the topics of `arms` (see the module docs).
@@ -207,46 +258,7 @@ impl SessionRecorder {
                 )));
             }
         }
-        // Every (topic, type), deduplicated by topic: arms may share a topic of one type.
-        let mut wanted: Vec<(String, &'static str)> = Vec::new();
-        let mut want = |topic: &str, ty: &'static str| -> Result<(), RecordError> {
-            match wanted.iter().find(|(t, _)| t == topic) {
-                Some((_, other)) if *other != ty => Err(arms_err(format!(
-                    "topic {topic} would hold both {other} and {ty}"
-                ))),
-                Some(_) => Ok(()),
-                None => {
-                    wanted.push((topic.to_string(), ty));
-                    Ok(())
-                }
-            }
-        };
-        let joints_topic = |a: &Arm| {
-            a.spec
-                .joint_state_topic
-                .clone()
-                .unwrap_or_else(|| format!("/fram/{}/joint_states", a.spec.view))
-        };
-        let gripper_type = |a: &Arm| match a.spec.gripper.kind {
-            GripperType::Float64 => FLOAT64,
-            GripperType::Bool => BOOL,
-            GripperType::JointState => JOINT_STATE,
-        };
-        for a in arms {
-            let v = &a.spec.view;
-            want(&joints_topic(a), JOINT_STATE)?;
-            want(&a.spec.gripper.topic, gripper_type(a))?;
-            want(&a.spec.camera.image_topic, COMPRESSED_IMAGE)?;
-            want(&a.spec.camera.info_topic, CAMERA_INFO)?;
-            if let Some(t) = &a.spec.tcp_pose_topic {
-                want(t, POSE_STAMPED)?;
-            }
-            want(&format!("/fram/{v}/target"), POSE_STAMPED)?;
-            want(&format!("/fram/{v}/tcp"), POSE_STAMPED)?;
-            want(&format!("/fram/{v}/trajectory"), POSE_ARRAY)?;
-        }
-        want(EVENTS_TOPIC, STRING)?;
-
+        let wanted = wanted_topics(arms, &arms_err)?;
         let options = WriterOptions::new(ChunkCompression::Zstd);
         let mut writer = McapWriter::create_new(path, &options)?;
         let mut registries = HashMap::new();

@@ -388,6 +388,25 @@ fn open_worker(
     Ok(w)
 }
 
+/// One task's collection as configured: what the attempt threads and the intake share.
+struct TaskJob<'a> {
+    opts: &'a CollectOptions,
+    setup: &'a WorkerSetup,
+    task_id: usize,
+    name: &'a str,
+    max_attempts: usize,
+    /// A started worker without an env yet (the one that listed the tasks), if any.
+    spare: &'a std::sync::Mutex<Option<Worker>>,
+    stop: &'a AtomicBool,
+}
+
+/// What the intake has collected of a task so far.
+struct Collected {
+    report: TaskReport,
+    writer: Option<LiberoWriter>,
+    seeds: Vec<u64>,
+}
+
 /// Collects one task into `file` (staged, renamed when complete).
 #[allow(clippy::too_many_arguments)]
 fn collect_task(
@@ -402,109 +421,34 @@ fn collect_task(
     stop: &AtomicBool,
 ) -> Result<TaskReport, CollectError> {
     let t0 = Instant::now();
+    let job = TaskJob {
+        opts,
+        setup,
+        task_id,
+        name,
+        max_attempts,
+        spare,
+        stop,
+    };
     let staging = opts.out.join(format!(".{name}_demo.hdf5.collecting"));
     if staging.exists() {
         std::fs::remove_file(&staging).map_err(io(&staging, "removing a stale staging file"))?;
     }
-    let mut report = TaskReport {
-        task_id,
-        task_name: name.to_owned(),
-        file: file.to_path_buf(),
-        demos: 0,
-        skipped: false,
-        attempts: 0,
-        expert_successes: 0,
-        replay_failures: 0,
-        expert_s: 0.0,
-        replay_s: 0.0,
-        seconds: 0.0,
-    };
-    let mut writer: Option<LiberoWriter> = None;
-    let mut seeds: Vec<u64> = Vec::new();
-    // Resume: the demos of an interrupted run (the `.partial` file) or of a finished file with
-    // fewer demos than asked are kept, and the attempts go on where they stopped.
-    let partial = partial_file(file);
-    if let Some(source) = [partial.as_path(), file].into_iter().find(|p| p.exists()) {
-        let resumed = resume_from(source, opts, &staging)?;
-        report.attempts = resumed.attempts;
-        report.expert_successes = resumed.expert_successes;
-        report.replay_failures = resumed.replay_failures;
-        report.demos = resumed.seeds.len();
-        seeds = resumed.seeds;
-        writer = Some(resumed.writer);
-        progress.warn(&format!(
-            "{}: resuming with its {} demos at attempt {} (seed {})",
-            source.display(),
-            report.demos,
-            report.attempts,
-            opts.seed.wrapping_add(report.attempts as u64) & 0xffff_ffff
-        ));
-    }
-    let next = AtomicUsize::new(report.attempts);
-    let done = AtomicBool::new(report.demos >= opts.episodes);
+    let mut c = start_task(&job, file, &staging, progress)?;
+    let next = AtomicUsize::new(c.report.attempts);
+    let done = AtomicBool::new(c.report.demos >= opts.episodes);
     let workers = opts.workers.clamp(1, max_attempts);
     let result = std::thread::scope(|scope| -> Result<(), CollectError> {
         let (tx, rx) = mpsc::channel::<(usize, AttemptResult)>();
         for id in 0..workers {
             let tx = tx.clone();
-            let (next, done) = (&next, &done);
-            scope.spawn(move || {
-                // A started worker without an env yet (the one that listed the tasks), if any.
-                let mut fresh: Option<Worker> = spare.lock().ok().and_then(|mut s| s.take());
-                let mut w: Option<Worker> = None;
-                loop {
-                    if done.load(Ordering::Relaxed) || stop.load(Ordering::Relaxed) {
-                        break;
-                    }
-                    let a = next.fetch_add(1, Ordering::SeqCst);
-                    if a >= max_attempts {
-                        break;
-                    }
-                    // A worker that dies or hangs is restarted and the attempt retried once.
-                    let mut r = None;
-                    for _try in 0..2 {
-                        let opened = match (w.take(), fresh.take()) {
-                            (Some(x), _) => Ok(x),
-                            (None, Some(mut x)) => x
-                                .open_task(&opts.suite, task_id, opts.render, opts.seed)
-                                .map(|_| x)
-                                .map_err(CollectError::from),
-                            (None, None) => open_worker(setup, id, opts, task_id),
-                        };
-                        let mut worker = match opened {
-                            Ok(x) => x,
-                            Err(e) => {
-                                r = Some(Err(e));
-                                break;
-                            }
-                        };
-                        let out = run_attempt(&mut worker, setup, opts, task_id, a);
-                        let lost = matches!(&out, Err(CollectError::Sim(e)) if e.worker_lost());
-                        if !lost {
-                            w = Some(worker);
-                        }
-                        r = Some(out);
-                        if !lost {
-                            break;
-                        }
-                    }
-                    let r = r.unwrap_or_else(|| {
-                        Err(CollectError::Invalid("attempt did not run".into()))
-                    });
-                    let fatal = r.is_err();
-                    if tx.send((a, r)).is_err() || fatal {
-                        break;
-                    }
-                }
-                for w in [w, fresh].into_iter().flatten() {
-                    w.close();
-                }
-            });
+            let (job, next, done) = (&job, &next, &done);
+            scope.spawn(move || attempt_loop(job, id, next, done, tx));
         }
         drop(tx);
         // Results in attempt order.
         let mut pending: BTreeMap<usize, AttemptResult> = BTreeMap::new();
-        let mut next_to_take = report.attempts;
+        let mut next_to_take = c.report.attempts;
         let mut first_err: Option<CollectError> = None;
         for (a, r) in rx {
             pending.insert(a, r);
@@ -513,62 +457,191 @@ fn collect_task(
                 if done.load(Ordering::Relaxed) || first_err.is_some() {
                     continue;
                 }
-                match r {
+                match take_attempt(&mut c, r, opts, &staging, progress) {
+                    Ok(finished) => {
+                        if finished {
+                            done.store(true, Ordering::Relaxed);
+                        }
+                    }
                     Err(e) => {
                         done.store(true, Ordering::Relaxed);
                         first_err = Some(e);
                     }
-                    Ok((att, rec)) => {
-                        report.attempts += 1;
-                        report.expert_s += att.expert_s;
-                        report.replay_s += att.replay_s;
-                        if att.expert_success {
-                            report.expert_successes += 1;
-                        }
-                        if att.replay_success == Some(false) {
-                            report.replay_failures += 1;
-                        }
-                        if let Some((mut record, attrs)) = rec {
-                            record.name = format!("demo_{}", report.demos);
-                            let written = match writer.as_mut() {
-                                Some(w) => w.write_demo(&record).map_err(CollectError::from),
-                                None => new_writer(&staging, attrs).and_then(|mut w| {
-                                    w.write_demo(&record)?;
-                                    writer = Some(w);
-                                    Ok(())
-                                }),
-                            };
-                            if let Err(e) = written {
-                                done.store(true, Ordering::Relaxed);
-                                first_err = Some(e);
-                                continue;
-                            }
-                            report.demos += 1;
-                            seeds.push(att.seed);
-                        }
-                        progress.attempt(&att, report.demos);
-                        if report.demos >= opts.episodes || gives_up(&report) {
-                            done.store(true, Ordering::Relaxed);
-                        }
-                    }
                 }
             }
         }
-        match first_err {
-            Some(e) => Err(e),
-            None => Ok(()),
-        }
+        first_err.map_or(Ok(()), Err)
     });
-    report.seconds = t0.elapsed().as_secs_f64();
+    c.report.seconds = t0.elapsed().as_secs_f64();
     let unfinished = match result {
         Err(e) => Some(e),
-        Ok(()) if stop.load(Ordering::Relaxed) && report.demos < opts.episodes => {
+        Ok(()) if stop.load(Ordering::Relaxed) && c.report.demos < opts.episodes => {
             Some(CollectError::Invalid(format!(
                 "interrupted: task {task_id} ({name}) left unfinished"
             )))
         }
         Ok(()) => None,
     };
+    finish_task(&job, c, file, unfinished, progress)
+}
+
+/// The task's state at its start: empty, or resumed from the demos of an interrupted run (the
+/// `.partial` file) or of a finished file with fewer demos than asked, whose attempts go on
+/// where they stopped.
+fn start_task(
+    job: &TaskJob,
+    file: &Path,
+    staging: &Path,
+    progress: &dyn CollectProgress,
+) -> Result<Collected, CollectError> {
+    let mut c = Collected {
+        report: TaskReport {
+            task_id: job.task_id,
+            task_name: job.name.to_owned(),
+            file: file.to_path_buf(),
+            demos: 0,
+            skipped: false,
+            attempts: 0,
+            expert_successes: 0,
+            replay_failures: 0,
+            expert_s: 0.0,
+            replay_s: 0.0,
+            seconds: 0.0,
+        },
+        writer: None,
+        seeds: Vec::new(),
+    };
+    let partial = partial_file(file);
+    let Some(source) = [partial.as_path(), file].into_iter().find(|p| p.exists()) else {
+        return Ok(c);
+    };
+    let resumed = resume_from(source, job.opts, staging)?;
+    c.report.attempts = resumed.attempts;
+    c.report.expert_successes = resumed.expert_successes;
+    c.report.replay_failures = resumed.replay_failures;
+    c.report.demos = resumed.seeds.len();
+    c.seeds = resumed.seeds;
+    c.writer = Some(resumed.writer);
+    progress.warn(&format!(
+        "{}: resuming with its {} demos at attempt {} (seed {})",
+        source.display(),
+        c.report.demos,
+        c.report.attempts,
+        job.opts.seed.wrapping_add(c.report.attempts as u64) & 0xffff_ffff
+    ));
+    Ok(c)
+}
+
+/// One attempt thread: takes the next attempt number until the task is done, stopped or out of
+/// attempts, and sends each result. A worker that dies or hangs is restarted and the attempt
+/// retried once; a fatal error ends the thread after it is sent.
+fn attempt_loop(
+    job: &TaskJob,
+    id: usize,
+    next: &AtomicUsize,
+    done: &AtomicBool,
+    tx: mpsc::Sender<(usize, AttemptResult)>,
+) {
+    let opts = job.opts;
+    let mut fresh: Option<Worker> = job.spare.lock().ok().and_then(|mut s| s.take());
+    let mut w: Option<Worker> = None;
+    loop {
+        if done.load(Ordering::Relaxed) || job.stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let a = next.fetch_add(1, Ordering::SeqCst);
+        if a >= job.max_attempts {
+            break;
+        }
+        let mut r = None;
+        for _try in 0..2 {
+            let opened = match (w.take(), fresh.take()) {
+                (Some(x), _) => Ok(x),
+                (None, Some(mut x)) => x
+                    .open_task(&opts.suite, job.task_id, opts.render, opts.seed)
+                    .map(|_| x)
+                    .map_err(CollectError::from),
+                (None, None) => open_worker(job.setup, id, opts, job.task_id),
+            };
+            let mut worker = match opened {
+                Ok(x) => x,
+                Err(e) => {
+                    r = Some(Err(e));
+                    break;
+                }
+            };
+            let out = run_attempt(&mut worker, job.setup, opts, job.task_id, a);
+            let lost = matches!(&out, Err(CollectError::Sim(e)) if e.worker_lost());
+            if !lost {
+                w = Some(worker);
+            }
+            r = Some(out);
+            if !lost {
+                break;
+            }
+        }
+        let r = r.unwrap_or_else(|| Err(CollectError::Invalid("attempt did not run".into())));
+        let fatal = r.is_err();
+        if tx.send((a, r)).is_err() || fatal {
+            break;
+        }
+    }
+    for w in [w, fresh].into_iter().flatten() {
+        w.close();
+    }
+}
+
+/// Counts one attempt's result (in attempt order) and writes its demo, if any, to the staging
+/// file: whether the task is done (enough demos, or the expert gave up).
+fn take_attempt(
+    c: &mut Collected,
+    r: AttemptResult,
+    opts: &CollectOptions,
+    staging: &Path,
+    progress: &dyn CollectProgress,
+) -> Result<bool, CollectError> {
+    let (att, rec) = r?;
+    c.report.attempts += 1;
+    c.report.expert_s += att.expert_s;
+    c.report.replay_s += att.replay_s;
+    if att.expert_success {
+        c.report.expert_successes += 1;
+    }
+    if att.replay_success == Some(false) {
+        c.report.replay_failures += 1;
+    }
+    if let Some((mut record, attrs)) = rec {
+        record.name = format!("demo_{}", c.report.demos);
+        match c.writer.as_mut() {
+            Some(w) => w.write_demo(&record)?,
+            None => {
+                let mut w = new_writer(staging, attrs)?;
+                w.write_demo(&record)?;
+                c.writer = Some(w);
+            }
+        }
+        c.report.demos += 1;
+        c.seeds.push(att.seed);
+    }
+    progress.attempt(&att, c.report.demos);
+    Ok(c.report.demos >= opts.episodes || gives_up(&c.report))
+}
+
+/// Puts the task's demos in place: the finished file when complete; the `.partial` file that
+/// the next run resumes from when `unfinished` (interrupted or failed), then that error.
+fn finish_task(
+    job: &TaskJob,
+    c: Collected,
+    file: &Path,
+    unfinished: Option<CollectError>,
+    progress: &dyn CollectProgress,
+) -> Result<TaskReport, CollectError> {
+    let (opts, task_id, name) = (job.opts, job.task_id, job.name);
+    let Collected {
+        report,
+        writer,
+        seeds,
+    } = c;
     let info = |complete: bool| {
         json!({
             "generator": format!("fram-eval collect {}", env!("CARGO_PKG_VERSION")),
@@ -587,9 +660,8 @@ fn collect_task(
             "complete": complete,
         })
     };
+    let partial = partial_file(file);
     if let Some(e) = unfinished {
-        // Interrupted or failed: the demos so far are kept in the `.partial` file, which the
-        // next run of the same command resumes from.
         let Some(w) = writer.filter(|_| report.demos > 0) else {
             return Err(e);
         };

@@ -219,58 +219,14 @@ fn attempt(
     policy_tx: &Sender<PolicyRequest>,
     record: &mut EpisodeRecord,
 ) -> Result<(), AttemptError> {
-    if slot.worker.is_none() {
-        slot.task = None;
-        slot.worker = Some(Worker::spawn(sh.setup, slot.id)?);
-    }
+    let info = open_task(slot, key, sh)?;
+    record.task_name = info.task_name.clone();
+    let instruction = instruction_for(sh, key, &info)?;
     let Some(worker) = slot.worker.as_mut() else {
         return Err(AttemptError::Policy("internal: no worker".into()));
     };
-    let want = (key.suite.clone(), key.task_id);
-    if slot.task.as_ref().map(|t| &t.0) != Some(&want) {
-        let info = worker.open_task(&key.suite, key.task_id, sh.image_size, sh.settings.seed)?;
-        slot.task = Some((want, info));
-    }
-    let info = match &slot.task {
-        Some((_, info)) => info.clone(),
-        None => return Err(AttemptError::Policy("internal: no task".into())),
-    };
-    record.task_name = info.task_name.clone();
-    if key.init_state >= info.num_init_states {
-        return Err(AttemptError::Sim(SimError::Setup(format!(
-            "{} task {} has {} initial states, episode asks for {}",
-            key.suite, key.task_id, info.num_init_states, key.init_state
-        ))));
-    }
-    let instruction = match &sh.settings.language {
-        // The instruction training used for this task (data::task), which is LIBERO's language.
-        LanguageSource::TaskName => crate::data::task::task_language(&info.task_name),
-        LanguageSource::PerTask(m) => m
-            .get(&(key.suite.clone(), key.task_id))
-            .cloned()
-            .ok_or_else(|| AttemptError::Policy(format!("no instruction for {key}")))?,
-    };
     let t_start = Instant::now();
-    let obs = worker.reset_init(
-        key.init_state,
-        episode_seed(sh.settings.seed, key, usize::MAX),
-        sh.settings.robot_init_qpos,
-    )?;
-    let base = obs.world_from_base.ok_or_else(|| {
-        AttemptError::Policy("RESET reply carries no robot base pose (base_pos)".into())
-    })?;
-    let add_times = |r: &mut EpisodeRecord, o: &Obs| {
-        r.sim_s += o.sim_s;
-        r.render_s += o.render_s;
-    };
-    add_times(record, &obs);
-    let mut obs = worker.step(
-        &vec![NOOP; sh.settings.settle_steps],
-        Render::Last,
-        false,
-        false,
-    )?;
-    add_times(record, &obs);
+    let (mut obs, base) = reset_and_settle(worker, key, sh, record)?;
     let max_steps = sh
         .settings
         .max_steps
@@ -278,9 +234,7 @@ fn attempt(
         .unwrap_or(400);
     let want_video = key.init_state < sh.settings.video;
     let mut frames: Vec<VideoFrame> = Vec::new();
-    let mut steps = 0usize;
-    let mut chunk = 0usize;
-    let mut success = false;
+    let (mut steps, mut chunk, mut success) = (0usize, 0usize, false);
     while steps < max_steps {
         if sh.stop.load(Ordering::Relaxed) {
             return Err(AttemptError::Interrupted);
@@ -291,20 +245,20 @@ fn attempt(
             .last_robot()
             .copied()
             .ok_or_else(|| AttemptError::Policy("observation without robot state".into()))?;
-        let (reply_tx, reply_rx) = mpsc::channel();
         let t_policy = Instant::now();
-        policy_tx
-            .send(PolicyRequest {
-                images: images.clone(),
-                state: robot.state(&base).to_vec(),
-                instruction: instruction.clone(),
-                seed: episode_seed(sh.settings.seed, key, chunk),
-                reply: reply_tx,
-            })
-            .map_err(|_| AttemptError::Policy("the policy thread stopped".into()))?;
+        let (reply, reply_rx) = mpsc::channel();
+        let request = PolicyRequest {
+            images: images.clone(),
+            state: robot.state(&base).to_vec(),
+            instruction: instruction.clone(),
+            seed: episode_seed(sh.settings.seed, key, chunk),
+            reply,
+        };
+        let stopped = || AttemptError::Policy("the policy thread stopped".into());
+        policy_tx.send(request).map_err(|_| stopped())?;
         let (out, _batch_s) = reply_rx
             .recv()
-            .map_err(|_| AttemptError::Policy("the policy thread stopped".into()))?
+            .map_err(|_| stopped())?
             .map_err(AttemptError::Policy)?;
         record.policy_s += t_policy.elapsed().as_secs_f64();
         if want_video {
@@ -324,9 +278,7 @@ fn attempt(
         if chunk == 0 {
             match slot.fault.take() {
                 Some(Fault::KillWorker) => worker.kill(),
-                Some(Fault::HangWorker) => {
-                    worker.sleep(3600.0, sh.setup.timeout)?;
-                }
+                Some(Fault::HangWorker) => worker.sleep(3600.0, sh.setup.timeout)?,
                 None => {}
             }
         }
@@ -338,17 +290,7 @@ fn attempt(
         obs = worker.step(&actions, render, true, false)?;
         add_times(record, &obs);
         if want_video {
-            // Every intermediate frame (the last one is the next chunk's observation).
-            // The chunk's prediction stays drawn while the chunk executes.
-            let overlay = frames.last().and_then(|f| f.overlay.clone());
-            for i in 0..obs.robot.len().saturating_sub(1) {
-                if let Some(views) = view_images(&obs, &sh.views, i) {
-                    frames.push(VideoFrame {
-                        views,
-                        overlay: overlay.clone(),
-                    });
-                }
-            }
+            push_chunk_frames(&mut frames, &obs, &sh.views);
         }
         steps += obs.steps;
         chunk += 1;
@@ -366,27 +308,125 @@ fn attempt(
     record.steps = steps;
     record.seconds = t_start.elapsed().as_secs_f64();
     if want_video && !frames.is_empty() {
-        let name = format!(
-            "{}_task{}_init{}_{}",
-            key.suite,
-            key.task_id,
-            key.init_state,
-            if success { "success" } else { "failure" }
-        );
-        let caption = format!(
-            "{} task {} init {}: {}",
-            key.suite, key.task_id, key.init_state, instruction
-        );
-        if let Err(e) = write_video(
-            &sh.settings.video_dir.join(name),
-            &frames,
-            &sh.views,
-            &caption,
-        ) {
-            eprintln!("warning: video for {key:?}: {e}");
-        }
+        save_video(key, sh, &frames, &instruction, success);
     }
     Ok(())
+}
+
+/// The slot's worker (spawned if needed) with the episode's task open: the task's info, once
+/// the episode's initial state is known to exist.
+fn open_task(slot: &mut Slot, key: &EpisodeKey, sh: &Shared) -> Result<TaskInfo, AttemptError> {
+    if slot.worker.is_none() {
+        slot.task = None;
+        slot.worker = Some(Worker::spawn(sh.setup, slot.id)?);
+    }
+    let Some(worker) = slot.worker.as_mut() else {
+        return Err(AttemptError::Policy("internal: no worker".into()));
+    };
+    let want = (key.suite.clone(), key.task_id);
+    if slot.task.as_ref().map(|t| &t.0) != Some(&want) {
+        let info = worker.open_task(&key.suite, key.task_id, sh.image_size, sh.settings.seed)?;
+        slot.task = Some((want, info));
+    }
+    let info = match &slot.task {
+        Some((_, info)) => info.clone(),
+        None => return Err(AttemptError::Policy("internal: no task".into())),
+    };
+    if key.init_state >= info.num_init_states {
+        return Err(AttemptError::Sim(SimError::Setup(format!(
+            "{} task {} has {} initial states, episode asks for {}",
+            key.suite, key.task_id, info.num_init_states, key.init_state
+        ))));
+    }
+    Ok(info)
+}
+
+/// The instruction the policy gets for the episode's task.
+fn instruction_for(sh: &Shared, key: &EpisodeKey, info: &TaskInfo) -> Result<String, AttemptError> {
+    match &sh.settings.language {
+        // The instruction training used for this task (data::task), which is LIBERO's language.
+        LanguageSource::TaskName => Ok(crate::data::task::task_language(&info.task_name)),
+        LanguageSource::PerTask(m) => m
+            .get(&(key.suite.clone(), key.task_id))
+            .cloned()
+            .ok_or_else(|| AttemptError::Policy(format!("no instruction for {key}"))),
+    }
+}
+
+/// Resets the worker to the episode's initial state and lets the scene settle: the first
+/// observation and the robot base's pose in the world.
+fn reset_and_settle(
+    worker: &mut Worker,
+    key: &EpisodeKey,
+    sh: &Shared,
+    record: &mut EpisodeRecord,
+) -> Result<(Obs, nalgebra::Isometry3<f64>), AttemptError> {
+    let obs = worker.reset_init(
+        key.init_state,
+        episode_seed(sh.settings.seed, key, usize::MAX),
+        sh.settings.robot_init_qpos,
+    )?;
+    let base = obs.world_from_base.ok_or_else(|| {
+        AttemptError::Policy("RESET reply carries no robot base pose (base_pos)".into())
+    })?;
+    add_times(record, &obs);
+    let obs = worker.step(
+        &vec![NOOP; sh.settings.settle_steps],
+        Render::Last,
+        false,
+        false,
+    )?;
+    add_times(record, &obs);
+    Ok((obs, base))
+}
+
+/// The simulator's and the renderer's time of a reply, into the episode's record.
+fn add_times(r: &mut EpisodeRecord, o: &Obs) {
+    r.sim_s += o.sim_s;
+    r.render_s += o.render_s;
+}
+
+/// A chunk's intermediate frames for the video (the last one is the next chunk's observation),
+/// with the chunk's prediction still drawn while it executes.
+fn push_chunk_frames(frames: &mut Vec<VideoFrame>, obs: &Obs, views: &[String]) {
+    let overlay = frames.last().and_then(|f| f.overlay.clone());
+    for i in 0..obs.robot.len().saturating_sub(1) {
+        if let Some(views) = view_images(obs, views, i) {
+            frames.push(VideoFrame {
+                views,
+                overlay: overlay.clone(),
+            });
+        }
+    }
+}
+
+/// Writes the episode's video; a failure is a warning, not a failed episode.
+fn save_video(
+    key: &EpisodeKey,
+    sh: &Shared,
+    frames: &[VideoFrame],
+    instruction: &str,
+    success: bool,
+) {
+    let name = format!(
+        "{}_task{}_init{}_{}",
+        key.suite,
+        key.task_id,
+        key.init_state,
+        if success { "success" } else { "failure" }
+    );
+    let caption = format!(
+        "{} task {} init {}: {}",
+        key.suite, key.task_id, key.init_state, instruction
+    );
+    if let Err(e) = write_video(
+        &sh.settings.video_dir.join(name),
+        frames,
+        &sh.views,
+        &caption,
+    ) {
+        eprintln!("warning: video for {key:?}: {e}");
+    }
 }
 
 fn write_video(
@@ -421,6 +461,24 @@ pub trait Progress: Sync {
     fn warn(&self, message: &str);
 }
 
+/// Why an evaluation run stopped before its episodes were done (finished episodes are in the
+/// log).
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// The checkpoint's views cannot be rendered.
+    #[error("the model's view {0:?} has no LIBERO camera (agentview, eye_in_hand)")]
+    NoCamera(String),
+    /// The policy failed on an episode (a bug or a bad checkpoint, not a simulator fault).
+    #[error("{episode}: {message}")]
+    Policy { episode: String, message: String },
+    /// The simulator cannot run the episodes as asked (a missing task, a bad set-up).
+    #[error("{0}")]
+    Setup(SimError),
+    /// The episode log could not be appended to.
+    #[error("{0}")]
+    Log(String),
+}
+
 /// Runs the pending `settings.episodes` and appends each result to `log` as it finishes.
 /// Returns the new records. `stop` is polled between chunks (Ctrl-C): unfinished episodes are
 /// not recorded, so a re-run does them.
@@ -431,21 +489,13 @@ pub fn run(
     log: &Mutex<EpisodeLog>,
     progress: &dyn Progress,
     stop: &AtomicBool,
-) -> Result<Vec<EpisodeRecord>, String> {
+) -> Result<Vec<EpisodeRecord>, EvalError> {
     let cfg = policy.config();
-    for v in &cfg.views {
-        if camera_for_view(v).is_none() {
-            return Err(format!(
-                "the model's view {v:?} has no LIBERO camera (agentview, eye_in_hand)"
-            ));
-        }
+    if let Some(v) = cfg.views.iter().find(|v| camera_for_view(v).is_none()) {
+        return Err(EvalError::NoCamera(v.clone()));
     }
-    let queue: Mutex<VecDeque<EpisodeKey>> =
-        Mutex::new(settings.episodes.iter().cloned().collect());
     let (policy_tx, policy_rx) = mpsc::channel::<PolicyRequest>();
     let batches = AtomicUsize::new(0);
-    let new_records: Mutex<Vec<EpisodeRecord>> = Mutex::new(Vec::new());
-    let workers = settings.workers.max(1).min(settings.episodes.len().max(1));
     let sh = Shared {
         settings,
         setup,
@@ -454,116 +504,23 @@ pub fn run(
         horizon: cfg.horizon,
         stop,
     };
-    let failure: Mutex<Option<String>> = Mutex::new(None);
+    let run = RunState {
+        queue: Mutex::new(settings.episodes.iter().cloned().collect()),
+        new_records: Mutex::new(Vec::new()),
+        failure: Mutex::new(None),
+        log,
+        progress,
+    };
+    let workers = settings.workers.max(1).min(settings.episodes.len().max(1));
     std::thread::scope(|scope| {
         let batches = &batches;
         scope.spawn(move || policy_loop(policy, policy_rx, batches));
         let mut handles = Vec::new();
         for id in 0..workers {
-            let sh = &sh;
-            let queue = &queue;
-            let new_records = &new_records;
-            let failure = &failure;
+            let (sh, run) = (&sh, &run);
             let fault = if id == 0 { settings.fault } else { None };
             let policy_tx = policy_tx.clone();
-            handles.push(scope.spawn(move || {
-                let mut slot = Slot {
-                    id,
-                    worker: None,
-                    task: None,
-                    fault,
-                };
-                loop {
-                    if sh.stop.load(Ordering::Relaxed) {
-                        break;
-                    }
-                    let key = match queue.lock() {
-                        Ok(mut q) => q.pop_front(),
-                        Err(_) => None,
-                    };
-                    let Some(key) = key else { break };
-                    progress.started(id, &key);
-                    let wall = Instant::now();
-                    let mut retries = 0u32;
-                    let record = loop {
-                        let mut rec = EpisodeRecord::new(&key);
-                        // What is known before the environment is built (LIBERO-Plus's list);
-                        // OPEN replaces the task name.
-                        let task = (key.suite.clone(), key.task_id);
-                        rec.category = settings.categories.get(&task).cloned();
-                        if let Some(n) = settings.task_names.get(&task) {
-                            rec.task_name = n.clone();
-                        }
-                        match attempt(&mut slot, &key, sh, &policy_tx, &mut rec) {
-                            Ok(()) => {
-                                rec.retries = retries;
-                                rec.worker_restarts = retries;
-                                rec.seconds = wall.elapsed().as_secs_f64();
-                                break Some(rec);
-                            }
-                            Err(AttemptError::Interrupted) => break None,
-                            Err(AttemptError::Policy(e)) => {
-                                *failure.lock().unwrap_or_else(|p| p.into_inner()) =
-                                    Some(format!("{key:?}: {e}"));
-                                sh.stop.store(true, Ordering::Relaxed);
-                                break None;
-                            }
-                            Err(AttemptError::Sim(e)) if e.unavailable() => {
-                                // Missing assets: not a failure of the policy, nothing to retry.
-                                slot.task = None;
-                                rec.outcome = Outcome::Unavailable;
-                                rec.error = Some(e.to_string());
-                                rec.seconds = wall.elapsed().as_secs_f64();
-                                break Some(rec);
-                            }
-                            Err(AttemptError::Sim(e)) => {
-                                // Whatever failed, the environment is suspect: start afresh.
-                                if let Some(mut w) = slot.worker.take() {
-                                    w.kill();
-                                }
-                                slot.task = None;
-                                if matches!(e, SimError::Setup(_)) {
-                                    *failure.lock().unwrap_or_else(|p| p.into_inner()) =
-                                        Some(e.to_string());
-                                    sh.stop.store(true, Ordering::Relaxed);
-                                    break None;
-                                }
-                                if retries == 0 {
-                                    progress.warn(&format!(
-                                        "{} task {} init {}: {e}; restarting worker {id} and retrying the episode",
-                                        key.suite, key.task_id, key.init_state
-                                    ));
-                                    retries += 1;
-                                    continue;
-                                }
-                                rec.retries = retries;
-                                rec.worker_restarts = retries;
-                                rec.outcome = Outcome::Error;
-                                rec.error = Some(e.to_string());
-                                rec.seconds = wall.elapsed().as_secs_f64();
-                                break Some(rec);
-                            }
-                        }
-                    };
-                    let Some(record) = record else { break };
-                    let appended = log
-                        .lock()
-                        .map_err(|_| "episode log poisoned".to_string())
-                        .and_then(|mut l| l.append(&record).map_err(|e| e.to_string()));
-                    if let Err(e) = appended {
-                        *failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
-                        sh.stop.store(true, Ordering::Relaxed);
-                        break;
-                    }
-                    progress.finished(&record);
-                    if let Ok(mut n) = new_records.lock() {
-                        n.push(record);
-                    }
-                }
-                if let Some(w) = slot.worker.take() {
-                    w.close();
-                }
-            }));
+            handles.push(scope.spawn(move || worker_loop(id, fault, sh, run, &policy_tx)));
         }
         // The workers hold the only senders now: the policy thread ends after the last one.
         drop(policy_tx);
@@ -571,10 +528,148 @@ pub fn run(
             let _ = h.join();
         }
     });
-    if let Some(f) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+    if let Some(f) = run.failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
         return Err(f);
     }
-    Ok(new_records.into_inner().unwrap_or_else(|p| p.into_inner()))
+    Ok(run
+        .new_records
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner()))
+}
+
+/// What the worker threads of a run share besides [`Shared`].
+struct RunState<'a> {
+    queue: Mutex<VecDeque<EpisodeKey>>,
+    new_records: Mutex<Vec<EpisodeRecord>>,
+    /// The first error that stops the run.
+    failure: Mutex<Option<EvalError>>,
+    log: &'a Mutex<EpisodeLog>,
+    progress: &'a dyn Progress,
+}
+
+impl RunState<'_> {
+    /// Records `e` as the run's failure and stops every worker.
+    fn fail(&self, sh: &Shared, e: EvalError) {
+        *self.failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+        sh.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// One worker thread: takes episodes from the queue until it is empty or the run stops, and
+/// logs each one's record.
+fn worker_loop(
+    id: usize,
+    fault: Option<Fault>,
+    sh: &Shared,
+    run: &RunState,
+    policy_tx: &Sender<PolicyRequest>,
+) {
+    let mut slot = Slot {
+        id,
+        worker: None,
+        task: None,
+        fault,
+    };
+    loop {
+        if sh.stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let key = match run.queue.lock() {
+            Ok(mut q) => q.pop_front(),
+            Err(_) => None,
+        };
+        let Some(key) = key else { break };
+        run.progress.started(id, &key);
+        let Some(record) = episode(&mut slot, &key, sh, run, policy_tx) else {
+            break;
+        };
+        let appended = run
+            .log
+            .lock()
+            .map_err(|_| "episode log poisoned".to_string())
+            .and_then(|mut l| l.append(&record).map_err(|e| e.to_string()));
+        if let Err(e) = appended {
+            run.fail(sh, EvalError::Log(e));
+            break;
+        }
+        run.progress.finished(&record);
+        if let Ok(mut n) = run.new_records.lock() {
+            n.push(record);
+        }
+    }
+    if let Some(w) = slot.worker.take() {
+        w.close();
+    }
+}
+
+/// One episode on `slot`, retried once on a fresh worker after a simulator fault: its record,
+/// or `None` when the run stops (interrupted, or a failure recorded in `run`).
+fn episode(
+    slot: &mut Slot,
+    key: &EpisodeKey,
+    sh: &Shared,
+    run: &RunState,
+    policy_tx: &Sender<PolicyRequest>,
+) -> Option<EpisodeRecord> {
+    let wall = Instant::now();
+    let mut retries = 0u32;
+    loop {
+        let mut rec = EpisodeRecord::new(key);
+        // What is known before the environment is built (LIBERO-Plus's list); OPEN replaces
+        // the task name.
+        let task = (key.suite.clone(), key.task_id);
+        rec.category = sh.settings.categories.get(&task).cloned();
+        if let Some(n) = sh.settings.task_names.get(&task) {
+            rec.task_name = n.clone();
+        }
+        match attempt(slot, key, sh, policy_tx, &mut rec) {
+            Ok(()) => {
+                rec.retries = retries;
+                rec.worker_restarts = retries;
+                rec.seconds = wall.elapsed().as_secs_f64();
+                return Some(rec);
+            }
+            Err(AttemptError::Interrupted) => return None,
+            Err(AttemptError::Policy(message)) => {
+                let episode = format!("{key:?}");
+                run.fail(sh, EvalError::Policy { episode, message });
+                return None;
+            }
+            Err(AttemptError::Sim(e)) if e.unavailable() => {
+                // Missing assets: not a failure of the policy, nothing to retry.
+                slot.task = None;
+                rec.outcome = Outcome::Unavailable;
+                rec.error = Some(e.to_string());
+                rec.seconds = wall.elapsed().as_secs_f64();
+                return Some(rec);
+            }
+            Err(AttemptError::Sim(e)) => {
+                // Whatever failed, the environment is suspect: start afresh.
+                if let Some(mut w) = slot.worker.take() {
+                    w.kill();
+                }
+                slot.task = None;
+                if matches!(e, SimError::Setup(_)) {
+                    run.fail(sh, EvalError::Setup(e));
+                    return None;
+                }
+                if retries == 0 {
+                    run.progress.warn(&format!(
+                        "{} task {} init {}: {e}; restarting worker {} and retrying the episode",
+                        key.suite, key.task_id, key.init_state, slot.id
+                    ));
+                    retries += 1;
+                    continue;
+                }
+                rec.retries = retries;
+                rec.worker_restarts = retries;
+                rec.outcome = Outcome::Error;
+                rec.error = Some(e.to_string());
+                rec.seconds = wall.elapsed().as_secs_f64();
+                return Some(rec);
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -105,7 +105,7 @@ impl Classification {
         })
     }
 
-    pub fn parse(text: &str) -> Result<Self, String> {
+    fn parse(text: &str) -> Result<Self, String> {
         let v: Value = serde_json::from_str(text).map_err(|e| format!("not JSON: {e}"))?;
         let obj = v
             .as_object()

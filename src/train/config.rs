@@ -2,6 +2,7 @@
 //! paper: every value it gives is a setting here with the paper's value as the default) and
 //! `[data]`. Parsing is strict: an unknown key or a wrong type is an error naming the file, the
 //! line and the key.
+use crate::util::invalid::Invalid;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -187,7 +188,7 @@ impl ConfigFile {
             message,
         };
         f.model.validate().map_err(|e| invalid(e.to_string()))?;
-        f.train.validate().map_err(invalid)?;
+        f.train.validate().map_err(|e| invalid(e.message))?;
         Ok(f)
     }
 
@@ -203,10 +204,13 @@ impl ConfigFile {
 
 impl TrainConfig {
     /// Reject values that cannot work, naming the key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Invalid> {
         let pos = |x: f64| x.is_finite() && x > 0.0;
         if self.batch_size == 0 {
-            return Err("train.batch_size must be ≥ 1".into());
+            return Err(Invalid::new(
+                "train.batch_size",
+                "train.batch_size must be ≥ 1",
+            ));
         }
         for (k, v) in [
             ("train.lr", self.lr),
@@ -214,22 +218,26 @@ impl TrainConfig {
             ("train.grad_clip", self.grad_clip),
         ] {
             if !pos(v) {
-                return Err(format!("{k} must be > 0 (got {v})"));
+                return Err(Invalid::new(k, format!("{k} must be > 0 (got {v})")));
             }
         }
         if !(self.ema_decay.is_finite() && (0.0..1.0).contains(&self.ema_decay)) {
-            return Err(format!(
-                "train.ema_decay must be in [0, 1) (got {})",
-                self.ema_decay
+            return Err(Invalid::new(
+                "train.ema_decay",
+                format!("train.ema_decay must be in [0, 1) (got {})", self.ema_decay),
             ));
         }
         if !(self.lambda_kp >= 0.0 && self.lambda_ori >= 0.0) {
-            return Err("train.lambda_kp and train.lambda_ori must be ≥ 0".into());
+            return Err(Invalid::new(
+                "train.lambda_kp",
+                "train.lambda_kp and train.lambda_ori must be ≥ 0",
+            ));
         }
         if self.epochs == 0 || self.metrics_every == 0 || self.last_every == 0 {
-            return Err(
-                "train.epochs, train.metrics_every and train.last_every must be ≥ 1".into(),
-            );
+            return Err(Invalid::new(
+                "train.epochs",
+                "train.epochs, train.metrics_every and train.last_every must be ≥ 1",
+            ));
         }
         Ok(())
     }

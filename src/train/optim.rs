@@ -293,17 +293,12 @@ impl Adam {
         Ok(stats)
     }
 
-    /// The step; with `ema`, the vars whose EMA shadow was updated with them (by name).
-    fn step_inner(
-        &mut self,
-        grads: &GradStore,
-        clip: Option<f64>,
-        ema: Option<&Ema>,
-    ) -> Result<(StepStats, HashSet<String>)> {
-        let mut ema_done = HashSet::new();
-        // Collect (group, slot, grad) and the per-var sums of squares, in a fixed order: on the
-        // CPU in f32 by one read-only pass each (`fused::sum_squares`, on both paths, so that
-        // they clip alike), elsewhere as tensors reduced on their device.
+    /// The vars' gradients as (group, slot, f32 gradient), in a fixed order, and their global
+    /// L2 norm. The per-var sums of squares are taken on the CPU in f32 by one read-only pass
+    /// each (`fused::sum_squares`, on both paths, so that they clip alike), elsewhere as tensors
+    /// reduced on their device.
+    #[allow(clippy::type_complexity)]
+    fn gradients(&self, grads: &GradStore) -> Result<(Vec<(usize, usize, Tensor)>, f64)> {
         let mut present: Vec<(usize, usize, Tensor)> = Vec::new();
         let mut host_sumsq: Vec<f64> = Vec::new();
         let mut sumsq: Vec<Tensor> = Vec::new();
@@ -342,6 +337,18 @@ impl Adam {
         let grad_norm = (host_sumsq.iter().sum::<f64>()
             + per_var.iter().map(|&x| f64::from(x)).sum::<f64>())
         .sqrt();
+        Ok((present, grad_norm))
+    }
+
+    /// The step; with `ema`, the vars whose EMA shadow was updated with them (by name).
+    fn step_inner(
+        &mut self,
+        grads: &GradStore,
+        clip: Option<f64>,
+        ema: Option<&Ema>,
+    ) -> Result<(StepStats, HashSet<String>)> {
+        let mut ema_done = HashSet::new();
+        let (present, grad_norm) = self.gradients(grads)?;
         if !grad_norm.is_finite() {
             let stats = StepStats {
                 grad_norm,

@@ -549,9 +549,33 @@ fn draw_panel(img: &mut RgbImage, rect: Rect, q: &Quantity) {
     let x_ticks = fitting_x_ticks(xlo, xhi, (area.x1 - area.x0) as f64);
 
     fill(img, area, BACKGROUND);
+    draw_grid(img, rect, area, (&xa, &x_ticks), (&ya, &y_ticks));
+    frame(img, area.inset(-1), FRAME);
+
+    for (i, series) in q.series.iter().enumerate() {
+        draw_series(
+            img,
+            area,
+            series,
+            split_color(&series.split, i),
+            log,
+            &xa,
+            &ya,
+        );
+    }
+}
+
+/// Grid lines, ticks and their labels of both axes (x labels kept inside `rect`).
+fn draw_grid(
+    img: &mut RgbImage,
+    rect: Rect,
+    area: Rect,
+    (xa, x_ticks): (&Axis, &[Tick]),
+    (ya, y_ticks): (&Axis, &[Tick]),
+) {
     // Grid and tick labels.
     let th = text_height("0", TICK_SCALE) as i64;
-    for t in &y_ticks {
+    for t in y_ticks {
         let y = ya.px(t.t).round() as i64;
         if y < area.y0 || y >= area.y1 {
             continue;
@@ -569,7 +593,7 @@ fn draw_panel(img: &mut RgbImage, rect: Rect, q: &Quantity) {
             TICK_SCALE,
         );
     }
-    for t in &x_ticks {
+    for t in x_ticks {
         let x = xa.px(t.t).round() as i64;
         if x < area.x0 || x >= area.x1 {
             continue;
@@ -587,37 +611,43 @@ fn draw_panel(img: &mut RgbImage, rect: Rect, q: &Quantity) {
             TICK_SCALE,
         );
     }
-    frame(img, area.inset(-1), FRAME);
+}
 
-    // Series.
+/// One series in `area`: a line, with markers when sparse; when denser than the pixels, a faint
+/// raw line under the column means.
+fn draw_series(
+    img: &mut RgbImage,
+    area: Rect,
+    s: &Series,
+    color: Rgb<u8>,
+    log: bool,
+    xa: &Axis,
+    ya: &Axis,
+) {
     let plot_w = (area.x1 - area.x0) as usize;
-    for (i, s) in q.series.iter().enumerate() {
-        let color = split_color(&s.split, i);
-        let pts: Vec<(f64, f64)> = s
-            .points
-            .iter()
-            .map(|&(x, v)| {
-                let t = if log { v.log10() } else { v };
-                (xa.px(x as f64), ya.px(t))
-            })
-            .collect();
-        if pts.len() > plot_w {
-            // Dense: faint raw line, column means on top.
-            polyline(img, area, &pts, tint(color, 0.3), 1);
-            polyline(img, area, &column_means(&pts), color, 2);
-        } else {
-            polyline(img, area, &pts, color, 2);
-            if pts.len() <= plot_w / 8 {
-                let r = if pts.len() <= plot_w / 20 { 3 } else { 2 };
-                for &(x, y) in &pts {
-                    let (x, y) = (x.round() as i64, y.round() as i64);
-                    fill(
-                        img,
-                        area.clip(Rect::new_i64(x - r, y - r, x + r + 1, y + r + 1)),
-                        color,
-                    );
-                }
-            }
+    let pts: Vec<(f64, f64)> = s
+        .points
+        .iter()
+        .map(|&(x, v)| {
+            let t = if log { v.log10() } else { v };
+            (xa.px(x as f64), ya.px(t))
+        })
+        .collect();
+    if pts.len() > plot_w {
+        polyline(img, area, &pts, tint(color, 0.3), 1);
+        polyline(img, area, &column_means(&pts), color, 2);
+        return;
+    }
+    polyline(img, area, &pts, color, 2);
+    if pts.len() <= plot_w / 8 {
+        let r = if pts.len() <= plot_w / 20 { 3 } else { 2 };
+        for &(x, y) in &pts {
+            let (x, y) = (x.round() as i64, y.round() as i64);
+            fill(
+                img,
+                area.clip(Rect::new_i64(x - r, y - r, x + r + 1, y + r + 1)),
+                color,
+            );
         }
     }
 }

@@ -542,15 +542,46 @@ fn finite(p: &TrajPoint) -> bool {
 }
 
 fn draw_trajectory(img: &mut RgbImage, fr: &Frame, panel: &Panel, style: &Style, sz: &Sizes) {
-    let clip = fr.clip;
     let pts = &panel.points;
-    let n = pts.len();
-    if n == 0 || clip.is_empty() {
+    if pts.is_empty() || fr.clip.is_empty() {
         return;
     }
     let pos: Vec<(f64, f64)> = pts.iter().map(|p| fr.to_px(p.u, p.v)).collect();
+    draw_polyline(img, fr.clip, pts, &pos, sz);
+    let axis_labels = match (panel.axes, finite(&pts[0])) {
+        (Some(axes), true) => draw_axes(img, fr, pos[0], &axes, sz),
+        _ => Vec::new(),
+    };
+    let label_at = draw_markers(img, fr, pts, &pos, style, sz);
+    // Labels on top of everything.
+    for (k, anchor) in label_at {
+        let text = k.to_string();
+        let (x, y) = label_origin(fr.clip, &anchor, &text, sz);
+        text_outlined(img, fr.clip, x, y, &text, LABEL, sz);
+    }
+    for ((x, y), name, color) in axis_labels {
+        text_outlined(
+            img,
+            fr.clip,
+            x.round() as i64,
+            y.round() as i64,
+            name,
+            color,
+            sz,
+        );
+    }
+}
 
-    // Polyline: outlines first, then colours, so crossings stay readable.
+/// The polyline through the points: outlines first, then colours, so crossings stay readable;
+/// segments touching an invalid point dashed.
+fn draw_polyline(
+    img: &mut RgbImage,
+    clip: Rect,
+    pts: &[TrajPoint],
+    pos: &[(f64, f64)],
+    sz: &Sizes,
+) {
+    let n = pts.len();
     let dash = Dash {
         period: 4.0 * sz.lw + 4.0,
         on: 2.0 * sz.lw + 2.0,
@@ -573,49 +604,66 @@ fn draw_trajectory(img: &mut RgbImage, fr: &Frame, panel: &Panel, style: &Style,
             thick_line(img, clip, pos[k - 1], pos[k], width, color, dash);
         }
     }
+}
 
-    // Orientation axes from the k=0 point, each with its letter at the tip.
-    let mut axis_labels = Vec::new();
-    if let (Some(axes), true) = (panel.axes, finite(&pts[0])) {
-        let o = pos[0];
-        let axis_w = sz.lw * 1.5;
-        let tips: Vec<Option<(f64, f64)>> = axes
-            .iter()
-            .map(|a| {
-                let (du, dv) = (a[0] as f64, a[1] as f64);
-                (du.is_finite() && dv.is_finite())
-                    .then(|| (o.0 + du / 2.0 * fr.w, o.1 + dv / 2.0 * fr.h))
-            })
-            .collect();
-        for tip in tips.iter().flatten() {
-            thick_line(img, clip, o, *tip, axis_w + 2.0 * sz.ow, OUTLINE, None);
-        }
-        for ((tip, color), name) in tips.iter().zip(AXIS_COLORS).zip(["X", "Y", "Z"]) {
-            if let Some(tip) = tip {
-                thick_line(img, clip, o, *tip, axis_w, color, None);
-                // Letter just beyond the tip, along the axis direction.
-                let (dx, dy) = (tip.0 - o.0, tip.1 - o.1);
-                let l = (dx * dx + dy * dy).sqrt();
-                let (ux, uy) = if l > 1e-9 {
-                    (dx / l, dy / l)
-                } else {
-                    (0.0, -1.0)
-                };
-                let th = sz.text_h() as f64;
-                let tw = text_width(name, sz.ts) as f64;
-                let d = 2.0 + sz.ow + th / 2.0;
-                let c = (tip.0 + ux * d, tip.1 + uy * d);
-                axis_labels.push(((c.0 - tw / 2.0, c.1 - th / 2.0), name, color));
-            }
-        }
+/// The orientation axes from the k=0 point at `o`: the letters to draw at their tips (top-left
+/// corner, text, colour), drawn last.
+fn draw_axes(
+    img: &mut RgbImage,
+    fr: &Frame,
+    o: (f64, f64),
+    axes: &[[f32; 2]; 3],
+    sz: &Sizes,
+) -> Vec<((f64, f64), &'static str, Rgb<u8>)> {
+    let clip = fr.clip;
+    let axis_w = sz.lw * 1.5;
+    let tips: Vec<Option<(f64, f64)>> = axes
+        .iter()
+        .map(|a| {
+            let (du, dv) = (a[0] as f64, a[1] as f64);
+            (du.is_finite() && dv.is_finite())
+                .then(|| (o.0 + du / 2.0 * fr.w, o.1 + dv / 2.0 * fr.h))
+        })
+        .collect();
+    for tip in tips.iter().flatten() {
+        thick_line(img, clip, o, *tip, axis_w + 2.0 * sz.ow, OUTLINE, None);
     }
+    let mut labels = Vec::new();
+    for ((tip, color), name) in tips.iter().zip(AXIS_COLORS).zip(["X", "Y", "Z"]) {
+        let Some(tip) = tip else { continue };
+        thick_line(img, clip, o, *tip, axis_w, color, None);
+        // Letter just beyond the tip, along the axis direction.
+        let (dx, dy) = (tip.0 - o.0, tip.1 - o.1);
+        let l = (dx * dx + dy * dy).sqrt();
+        let (ux, uy) = if l > 1e-9 {
+            (dx / l, dy / l)
+        } else {
+            (0.0, -1.0)
+        };
+        let th = sz.text_h() as f64;
+        let tw = text_width(name, sz.ts) as f64;
+        let d = 2.0 + sz.ow + th / 2.0;
+        let c = (tip.0 + ux * d, tip.1 + uy * d);
+        labels.push(((c.0 - tw / 2.0, c.1 - th / 2.0), name, color));
+    }
+    labels
+}
 
-    // Markers. Off-view points become arrows on the border.
+/// The point markers (the end star underneath, off-view points as arrows on the border): where
+/// the index labels go.
+fn draw_markers(
+    img: &mut RgbImage,
+    fr: &Frame,
+    pts: &[TrajPoint],
+    pos: &[(f64, f64)],
+    style: &Style,
+    sz: &Sizes,
+) -> Vec<(usize, LabelAnchor)> {
+    let (clip, n) = (fr.clip, pts.len());
     let last = n - 1;
-    let mut label_at: Vec<(usize, LabelAnchor)> = Vec::new();
+    let mut label_at = Vec::new();
     let wants_label =
         |k: usize| k == 0 || k == last || (style.label_every > 0 && k % style.label_every == 0);
-    // The end star goes underneath everything else.
     if finite(&pts[last]) && pts[last].in_view() {
         let c = if pts[last].valid {
             gradient_color(last, n)
@@ -653,54 +701,36 @@ fn draw_trajectory(img: &mut RgbImage, fr: &Frame, panel: &Panel, style: &Style,
             label_at.push((k, anchor));
         }
     }
+    label_at
+}
 
-    // Labels on top of everything.
-    for (k, anchor) in label_at {
-        let text = k.to_string();
-        let tw = text_width(&text, sz.ts) as f64;
-        let th = sz.text_h() as f64;
-        let space = 1.0 + sz.ow;
-        let (mut x, mut y) = match anchor {
-            LabelAnchor::Beside { center, radius } => {
-                let mut x = center.0 + radius + space;
-                if x + tw + sz.ow > clip.x1 as f64 {
-                    x = center.0 - radius - space - tw;
-                }
-                (x, center.1 - th / 2.0)
+/// Top-left pixel of `text` at `anchor`: beside the marker (left of it near the right edge) or
+/// behind an arrow's base, kept inside the frame.
+fn label_origin(clip: Rect, anchor: &LabelAnchor, text: &str, sz: &Sizes) -> (i64, i64) {
+    let tw = text_width(text, sz.ts) as f64;
+    let th = sz.text_h() as f64;
+    let space = 1.0 + sz.ow;
+    let (x, y) = match *anchor {
+        LabelAnchor::Beside { center, radius } => {
+            let mut x = center.0 + radius + space;
+            if x + tw + sz.ow > clip.x1 as f64 {
+                x = center.0 - radius - space - tw;
             }
-            LabelAnchor::Inward { tip, dir } => {
-                // Centre of the label box just behind the arrow's base.
-                let half = (tw.abs() * dir.0.abs() + th * dir.1.abs()) / 2.0;
-                let d = sz.arrow_len + space + half;
-                (tip.0 - dir.0 * d - tw / 2.0, tip.1 - dir.1 * d - th / 2.0)
-            }
-        };
-        // Keep the label inside the frame.
-        let (x0, y0) = (clip.x0 as f64 + sz.ow, clip.y0 as f64 + sz.ow);
-        let (x1, y1) = (clip.x1 as f64 - sz.ow - tw, clip.y1 as f64 - sz.ow - th);
-        x = x.min(x1).max(x0);
-        y = y.min(y1).max(y0);
-        text_outlined(
-            img,
-            clip,
-            x.round() as i64,
-            y.round() as i64,
-            &text,
-            LABEL,
-            sz,
-        );
-    }
-    for ((x, y), name, color) in axis_labels {
-        text_outlined(
-            img,
-            clip,
-            x.round() as i64,
-            y.round() as i64,
-            name,
-            color,
-            sz,
-        );
-    }
+            (x, center.1 - th / 2.0)
+        }
+        LabelAnchor::Inward { tip, dir } => {
+            // Centre of the label box just behind the arrow's base.
+            let half = (tw.abs() * dir.0.abs() + th * dir.1.abs()) / 2.0;
+            let d = sz.arrow_len + space + half;
+            (tip.0 - dir.0 * d - tw / 2.0, tip.1 - dir.1 * d - th / 2.0)
+        }
+    };
+    let (x0, y0) = (clip.x0 as f64 + sz.ow, clip.y0 as f64 + sz.ow);
+    let (x1, y1) = (clip.x1 as f64 - sz.ow - tw, clip.y1 as f64 - sz.ow - th);
+    (
+        x.min(x1).max(x0).round() as i64,
+        y.min(y1).max(y0).round() as i64,
+    )
 }
 
 enum LabelAnchor {

@@ -118,7 +118,7 @@ fn parse_line(path: &Path, line_no: usize, bytes: &[u8]) -> Result<EpisodeRecord
     };
     let rec: EpisodeRecord = serde_json::from_slice(bytes)
         .map_err(|e| corrupt(format!("not an episode record: {e}")))?;
-    rec.check().map_err(corrupt)?;
+    rec.check().map_err(|e| corrupt(e.message))?;
     Ok(rec)
 }
 
@@ -328,10 +328,10 @@ impl EpisodeLog {
 
     /// Appends one record as one line and forces it to disk before returning.
     pub fn append(&mut self, record: &EpisodeRecord) -> Result<()> {
-        record.check().map_err(|reason| ResultsError::BadRecord {
+        record.check().map_err(|e| ResultsError::BadRecord {
             path: self.path.clone(),
             key: record.key(),
-            reason,
+            reason: e.message,
         })?;
         let mut line = serde_json::to_string(record).map_err(|e| ResultsError::BadRecord {
             path: self.path.clone(),

@@ -27,6 +27,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::util::invalid::Invalid;
+
 /// Name of the episode log inside an output directory.
 pub const LOG_FILE: &str = "episodes.jsonl";
 /// Name of the JSON summary inside an output directory.
@@ -238,12 +240,15 @@ impl EpisodeRecord {
 
     /// Consistency checks applied when reading and appending: `success` agrees with `outcome`,
     /// times are finite and non-negative.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), Invalid> {
         if self.success != (self.outcome == Outcome::Success) {
-            return Err(format!(
-                "success = {} contradicts outcome = {:?}",
-                self.success,
-                self.outcome.as_str()
+            return Err(Invalid::new(
+                "success",
+                format!(
+                    "success = {} contradicts outcome = {:?}",
+                    self.success,
+                    self.outcome.as_str()
+                ),
             ));
         }
         for (name, v) in [
@@ -253,7 +258,10 @@ impl EpisodeRecord {
             ("policy_s", self.policy_s),
         ] {
             if !v.is_finite() || v < 0.0 {
-                return Err(format!("{name} = {v} is not a finite non-negative time"));
+                return Err(Invalid::new(
+                    name,
+                    format!("{name} = {v} is not a finite non-negative time"),
+                ));
             }
         }
         Ok(())
