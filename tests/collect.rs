@@ -9,13 +9,13 @@ use std::process::{Command, Output};
 use fram::data::libero::{LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
 use fram::data::libero_writer::DemoRecord;
 
+mod common;
+
 const TASK0: &str =
     "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate";
 
 fn eval_bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_fram-eval"));
-    c.env("HDF5_USE_FILE_LOCKING", "FALSE");
-    c
+    common::bin("fram-eval")
 }
 
 fn collect_cmd(out: &Path, suite: &str, task: usize) -> Command {
@@ -60,16 +60,7 @@ fn demo_seed(file: &Path, demo: &str) -> i64 {
 }
 
 fn run_ok(c: &mut Command) -> Output {
-    let out = c.output().expect("run fram-eval");
-    if !out.status.success() {
-        panic!(
-            "fram-eval failed ({}):\nstdout:\n{}\nstderr:\n{}",
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    out
+    common::run_ok(c)
 }
 
 #[test]

@@ -11,16 +11,7 @@ use common::{bin, fixture, tiny_checkpoint, Arms};
 
 /// Runs `fram-eval`, which must succeed; its output.
 fn run(c: &mut Command) -> Output {
-    let out = c.output().expect("run fram-eval");
-    if !out.status.success() {
-        panic!(
-            "fram-eval failed ({}):\nstdout:\n{}\nstderr:\n{}",
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    out
+    common::run_ok(c)
 }
 
 fn records(out: &Path) -> Vec<EpisodeRecord> {

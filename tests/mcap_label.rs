@@ -62,16 +62,9 @@ fn right_alternatives_layout(t: String) -> String {
     t
 }
 
+/// The synthetic recordings' joint motion (shared with the other tests).
 fn joints(arm: usize, t: f64) -> [f64; 6] {
-    let s = if arm == 0 { 1.0 } else { -1.0 };
-    [
-        s * 0.25 * t,
-        -1.6 + 0.15 * (1.5 * t).sin(),
-        1.7 - 0.1 * t,
-        -1.7 + 0.05 * t,
-        -std::f64::consts::FRAC_PI_2,
-        0.2 * t,
-    ]
+    common::demo_joints(arm, t)
 }
 
 /// Gripper closed from this frame on, per arm.
@@ -329,15 +322,7 @@ fn label(rec: &Path, layout: &Path, out: &Path) -> (bool, String) {
 }
 
 fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .map(|r| {
-            r.filter_map(|e| e.ok())
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .collect()
-        })
-        .unwrap_or_default();
-    v.sort();
-    v
+    common::files_in(dir)
 }
 
 /// The timeline frame a stored stamp belongs to.

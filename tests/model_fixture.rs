@@ -26,19 +26,7 @@ fn tiny_model_overfits_a_fixture_batch_and_serves_it() {
     label_file(&fixture(), tmp.path(), &JobSettings::default(), &|| {}).expect("labels");
     let src = LiberoFile::open(&fixture()).expect("fixture");
     let cfg = FramConfig::tiny(Variant::Fram);
-    let ds = Dataset::open(
-        &[fixture()],
-        Some(tmp.path()),
-        &Expect {
-            k: cfg.k,
-            horizon: cfg.horizon,
-            views: &cfg.views,
-            action_dim: cfg.action_dim,
-            state_dim: cfg.state_dim,
-        },
-        0,
-    )
-    .expect("dataset");
+    let ds = Dataset::open(&[fixture()], Some(tmp.path()), &Expect::of(&cfg), 0).expect("dataset");
     let samples: Vec<SampleRef> = [(0, 10), (0, 60), (1, 100), (2, 140)]
         .iter()
         .map(|&(demo, t)| SampleRef { source: 0, demo, t })

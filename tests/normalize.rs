@@ -40,13 +40,7 @@ fn libero_actions_train_at_unit_scale_and_come_back_in_robot_units() {
     let ds = Dataset::open(
         &[root().join("tests/fixtures/libero")],
         Some(&labels),
-        &Expect {
-            k: cfg.k,
-            horizon: cfg.horizon,
-            views: &cfg.views,
-            action_dim: cfg.action_dim,
-            state_dim: cfg.state_dim,
-        },
+        &Expect::of(&cfg),
         1,
     )
     .expect("dataset");

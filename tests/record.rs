@@ -39,16 +39,9 @@ fn ns(t: f64) -> i64 {
     T0 + (t * 1e9).round() as i64
 }
 
+/// The synthetic recordings' joint motion (shared with the other tests).
 fn joints(arm: usize, t: f64) -> [f64; 6] {
-    let s = if arm == 0 { 1.0 } else { -1.0 };
-    [
-        s * 0.25 * t,
-        -1.6 + 0.15 * (1.5 * t).sin(),
-        1.7 - 0.1 * t,
-        -1.7 + 0.05 * t,
-        -std::f64::consts::FRAC_PI_2,
-        0.2 * t,
-    ]
+    common::demo_joints(arm, t)
 }
 
 /// The gripper closes and opens again on the left, closes on the right.

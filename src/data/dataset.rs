@@ -244,6 +244,19 @@ pub struct Expect<'a> {
     pub state_dim: usize,
 }
 
+impl<'a> Expect<'a> {
+    /// What a model of `cfg` needs of its data.
+    pub fn of(cfg: &'a crate::model::FramConfig) -> Self {
+        Self {
+            k: cfg.k,
+            horizon: cfg.horizon,
+            views: &cfg.views,
+            action_dim: cfg.action_dim,
+            state_dim: cfg.state_dim,
+        }
+    }
+}
+
 /// Demo files, their labels and the train/validation split.
 pub struct Dataset {
     sources: Vec<Source>,

@@ -473,13 +473,7 @@ impl<'a> Trainer<'a> {
         let ds = Dataset::open(
             &cfg.data.demos,
             cfg.data.labels.as_deref(),
-            &Expect {
-                k: m.k,
-                horizon: m.horizon,
-                views: &m.views,
-                action_dim: m.action_dim,
-                state_dim: m.state_dim,
-            },
+            &Expect::of(m),
             tc.val_episodes_per_task,
         )?;
         let (model, varmap, text) = build_from_file(m, &cfg.weights, tc.seed, dev)?;

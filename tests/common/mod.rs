@@ -34,6 +34,48 @@ pub fn bin(name: &str) -> Command {
     c
 }
 
+/// Runs `cmd`, which must succeed: its output (a failure panics with both streams).
+pub fn run_ok(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().expect("the binary runs");
+    if !out.status.success() {
+        panic!(
+            "{} failed ({}):\nstdout:\n{}\nstderr:\n{}",
+            Path::new(cmd.get_program()).display(),
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    out
+}
+
+/// The names of the entries of `dir`, sorted (none if it cannot be read).
+pub fn files_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// The joint angles (rad) of arm 0 or 1 at `t` s in the synthetic dual-arm recordings: a smooth
+/// motion inside the UR5e's workspace, mirrored between the arms.
+pub fn demo_joints(arm: usize, t: f64) -> [f64; 6] {
+    let s = if arm == 0 { 1.0 } else { -1.0 };
+    [
+        s * 0.25 * t,
+        -1.6 + 0.15 * (1.5 * t).sin(),
+        1.7 - 0.1 * t,
+        -1.7 + 0.05 * t,
+        -std::f64::consts::FRAC_PI_2,
+        0.2 * t,
+    ]
+}
+
 /// Runs `cmd` to the end: whether it succeeded, and its stdout followed by its stderr.
 pub fn run(cmd: &mut Command) -> (bool, String) {
     let out = cmd.output().expect("the binary runs");
