@@ -17,6 +17,12 @@
 //!
 //! The binaries in `src/bin/` parse arguments and wire these together. What each module *may*
 //! import is the README's architecture table, which `tests/structure.rs` checks.
+//!
+//! Visibility: the CPU kernels behind the model's layers (`model::{conv, batchnorm, bn_eval,
+//! bcast, pool, rowwise, skinny}`), the simulator bridge's wire format (`sim::protocol`), the
+//! controller simulator's register I/O (`robot::sim_io`) and the TOML plumbing
+//! (`data::toml_file`) are crate-private: they are reached through the layers, the worker and
+//! the config loaders, and can change without breaking users.
 pub mod data;
 pub mod geometry;
 pub mod ingest;

@@ -15,7 +15,7 @@ pub mod robot_demos;
 pub mod ros_image;
 pub mod ros_msg;
 pub mod task;
-pub mod toml_file;
+pub(crate) mod toml_file;
 
 /// Turn off HDF5's advisory file locking for this process (unless the user set
 /// `HDF5_USE_FILE_LOCKING` already). Our writers never expose partial files (temporary name +

@@ -42,7 +42,9 @@ use rayon::prelude::*;
 /// `Ho = (H + 2·padding − kh) / stride + 1`.
 ///
 /// CPU f32: im2col + gemm custom op with an im2col/col2im backward (see the module docs);
-/// anything else: candle's `Tensor::conv2d`.
+/// anything else: candle's `Tensor::conv2d`. (The tests' shorthand for
+/// [`conv2d_with_config`].)
+#[cfg(test)]
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
     let cfg = Conv2dConfig {
         padding,
@@ -52,7 +54,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
     conv2d_with_config(x, w, &cfg)
 }
 
-/// [`conv2d`] with a candle-nn [`Conv2dConfig`]: the custom op for CPU f32 with dilation 1 and
+/// Bias-free 2-D convolution with a candle-nn [`Conv2dConfig`]: the custom op for CPU f32 with dilation 1 and
 /// groups 1; otherwise exactly what `candle_nn::Conv2d` (no bias) does, `conv2d_with_algo` with
 /// every field of `cfg`.
 pub fn conv2d_with_config(x: &Tensor, w: &Tensor, cfg: &Conv2dConfig) -> Result<Tensor> {

@@ -1,12 +1,12 @@
 //! FRAM in candle (§III B–D of the paper): encoders, FiLM, trajectory decoders, the
 //! trajectory-guided sampler, the flow-matching action expert, losses, ablations, parameter
 //! accounting and checkpoints.
-pub mod batchnorm;
-pub mod bcast;
-pub mod bn_eval;
+pub(crate) mod batchnorm;
+pub(crate) mod bcast;
+pub(crate) mod bn_eval;
 pub mod checkpoint;
 pub mod config;
-pub mod conv;
+pub(crate) mod conv;
 pub mod fram;
 pub mod heap;
 pub mod hub;
@@ -14,12 +14,12 @@ pub mod init;
 pub mod layers;
 pub mod loss;
 pub mod normalize;
-pub mod pool;
+pub(crate) mod pool;
 pub mod resnet;
-pub mod rowwise;
+pub(crate) mod rowwise;
 pub mod sampler;
 pub mod siglip_text;
-pub mod skinny;
+pub(crate) mod skinny;
 #[cfg(test)]
 mod test_util;
 pub mod threads;

@@ -39,7 +39,7 @@ pub mod rtde_client;
 pub mod rtde_server;
 pub mod session;
 pub mod sim_controller;
-pub mod sim_io;
+pub(crate) mod sim_io;
 pub mod urscript;
 
 /// First input double register of the target pose (six consecutive registers).

@@ -4,7 +4,7 @@
 pub mod collect;
 pub mod eval;
 pub mod plus;
-pub mod protocol;
+pub(crate) mod protocol;
 pub mod replay;
 pub mod results;
 pub mod suite;
