@@ -190,6 +190,25 @@ pub struct TaskReport {
     pub seconds: f64,
 }
 
+impl TaskReport {
+    /// A task with `demos` in its file and no attempt made yet.
+    fn unattempted(task_id: usize, task_name: &str, file: &Path, demos: usize) -> Self {
+        Self {
+            task_id,
+            task_name: task_name.to_owned(),
+            file: file.to_path_buf(),
+            demos,
+            skipped: false,
+            attempts: 0,
+            expert_successes: 0,
+            replay_failures: 0,
+            expert_s: 0.0,
+            replay_s: 0.0,
+            seconds: 0.0,
+        }
+    }
+}
+
 /// Progress callbacks (called from the collecting thread).
 pub trait CollectProgress: Sync {
     /// A task starts: `target` demos wanted, at most `max_attempts` attempts.
@@ -275,17 +294,8 @@ pub fn collect(
         if let Some(n) = existing_demos(&file)? {
             if n >= opts.episodes {
                 let r = TaskReport {
-                    task_id: task.task_id,
-                    task_name: task.name.clone(),
-                    file,
-                    demos: n,
                     skipped: true,
-                    attempts: 0,
-                    expert_successes: 0,
-                    replay_failures: 0,
-                    expert_s: 0.0,
-                    replay_s: 0.0,
-                    seconds: 0.0,
+                    ..TaskReport::unattempted(task.task_id, &task.name, &file, n)
                 };
                 progress.task_done(&r);
                 reports.push(r);
@@ -495,19 +505,7 @@ fn start_task(
     progress: &dyn CollectProgress,
 ) -> Result<Collected, CollectError> {
     let mut c = Collected {
-        report: TaskReport {
-            task_id: job.task_id,
-            task_name: job.name.to_owned(),
-            file: file.to_path_buf(),
-            demos: 0,
-            skipped: false,
-            attempts: 0,
-            expert_successes: 0,
-            replay_failures: 0,
-            expert_s: 0.0,
-            replay_s: 0.0,
-            seconds: 0.0,
-        },
+        report: TaskReport::unattempted(job.task_id, job.name, file, 0),
         writer: None,
         seeds: Vec::new(),
     };
