@@ -1,6 +1,6 @@
 //! In-place CPU kernels for the optimiser's per-step updates: Adam's moments and weights and the
 //! EMA shadow weights of a var in one pass over its flat f32 buffers ([`adam_update`], nested
-//! candle in-place ops), the EMA alone ([`ema_update`], an [`InplaceOp3`]), and the gradient's
+//! candle in-place ops), the EMA alone ([`ema_update`]), and the gradient's
 //! sum of squares for clipping ([`sum_squares`]); no allocation.
 //!
 //! They compute exactly what [`super::optim`]'s tensor expressions compute — the same f32
@@ -11,9 +11,7 @@
 //! Large buffers are split across the rayon threads in fixed chunks; every element's result
 //! depends on that element only, so the split does not change any value.
 
-use candle_core::{
-    bail, CpuStorage, DType, Device, InplaceOp1, InplaceOp3, Layout, Result, Storage, Tensor,
-};
+use candle_core::{bail, CpuStorage, DType, Device, InplaceOp1, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
 use crate::model::batchnorm::{f32_slice, f32_slice_mut, sum_map};
@@ -25,53 +23,6 @@ const CHUNK: usize = 1 << 15;
 pub fn applies(ts: &[&Tensor]) -> bool {
     ts.iter()
         .all(|t| matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32 && t.is_contiguous())
-}
-
-/// `dst[i] ← f(dst[i], a[i], b[i])` over three equal-length contiguous f32 tensors.
-struct Elementwise<F> {
-    name: &'static str,
-    f: F,
-}
-
-impl<F: Fn(f32, f32, f32) -> f32 + Sync> InplaceOp3 for Elementwise<F> {
-    fn name(&self) -> &'static str {
-        self.name
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<()> {
-        let op = self.name;
-        let (a, b) = (f32_slice(s2, l2, op)?, f32_slice(s3, l3, op)?);
-        let dst = f32_slice_mut(s1, l1, op)?;
-        if dst.len() != a.len() || dst.len() != b.len() {
-            bail!(
-                "{op}: buffer lengths {} / {} / {}",
-                dst.len(),
-                a.len(),
-                b.len()
-            );
-        }
-        let run = |(d, (a, b)): (&mut [f32], (&[f32], &[f32]))| {
-            for ((d, a), b) in d.iter_mut().zip(a).zip(b) {
-                *d = (self.f)(*d, *a, *b);
-            }
-        };
-        if dst.len() <= CHUNK {
-            run((dst, (a, b)));
-        } else {
-            dst.par_chunks_mut(CHUNK)
-                .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
-                .for_each(run);
-        }
-        Ok(())
-    }
 }
 
 /// `Σ t²` of a contiguous CPU f32 tensor in one read-only pass, without the full-size `t²`
@@ -93,16 +44,6 @@ pub fn sum_squares(t: &Tensor) -> Option<f64> {
         .map(|p| sum_map(p, |v| v * v))
         .collect();
     Some(parts.iter().sum())
-}
-
-fn apply(
-    dst: &Tensor,
-    a: &Tensor,
-    b: &Tensor,
-    name: &'static str,
-    f: impl Fn(f32, f32, f32) -> f32 + Sync,
-) -> Result<()> {
-    dst.inplace_op3(a, b, &Elementwise { name, f })
 }
 
 /// Runs `f` on the f32 contents of `t` (contiguous, CPU), writable. candle's in-place op hands
@@ -248,8 +189,26 @@ pub fn adam_update(
 /// One EMA update in place: shadow ← shadow·d + θ·(1−d).
 pub fn ema_update(shadow: &Tensor, theta: &Tensor, decay: f64) -> Result<()> {
     let (d, omd) = (decay as f32, (1.0 - decay) as f32);
-    apply(shadow, theta, theta, "fused-ema", |s, th, _| {
-        (s * d + 0.0) + (th * omd + 0.0)
+    let name = "fused-ema";
+    with_ref(theta, name, |th| {
+        with_mut(shadow, name, |s| {
+            if s.len() != th.len() {
+                bail!("{name}: buffer lengths {} / {}", s.len(), th.len());
+            }
+            let run = |(s, th): (&mut [f32], &[f32])| {
+                for (s, th) in s.iter_mut().zip(th) {
+                    *s = (*s * d + 0.0) + (*th * omd + 0.0);
+                }
+            };
+            if s.len() <= CHUNK {
+                run((s, th));
+            } else {
+                s.par_chunks_mut(CHUNK)
+                    .zip(th.par_chunks(CHUNK))
+                    .for_each(run);
+            }
+            Ok(())
+        })
     })
 }
 
