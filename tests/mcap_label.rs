@@ -41,6 +41,8 @@ struct Faults {
     right_alternatives: bool,
     /// The left gripper's schema names a type the file does not define.
     broken_gripper_schema: bool,
+    /// The right image of this frame is not a JPEG (found in pass 2, while the reader runs on).
+    bad_jpeg_at: Option<usize>,
 }
 
 /// The layout edit that matches `Faults::right_alternatives`.
@@ -274,7 +276,12 @@ fn write_recording(path: &Path, faults: Faults) {
                 }
                 set_stamp(&mut v, stamp);
                 v.set("format", "jpeg".into()).expect("format");
-                v.set("data", Value::Bytes(jpeg(arm, i))).expect("data");
+                let data = if arm == 1 && faults.bad_jpeg_at == Some(i) {
+                    b"\xff\xd8 not a JPEG".to_vec()
+                } else {
+                    jpeg(arm, i)
+                };
+                v.set("data", Value::Bytes(data)).expect("data");
                 w.write(ch[arm][2], t, &v).expect("write");
             }
             _ => {
@@ -618,6 +625,27 @@ fn damaged_or_inconsistent_recordings_fail_naming_the_problem_and_write_nothing(
         "{text}"
     );
     assert!(files_in(&out).is_empty());
+
+    // An image that does not decode, early in pass 2: the decoder's error names the topic (not
+    // the reader, which it stops), and nothing is left behind.
+    let bad = tmp.path().join("bad_jpeg.mcap");
+    write_recording(
+        &bad,
+        Faults {
+            bad_jpeg_at: Some(3),
+            ..Faults::default()
+        },
+    );
+    let out = tmp.path().join("out_bad_jpeg");
+    let (ok, text) = label(&bad, &layout, &out);
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("/right/wrist_camera/image/compressed")
+            && text.contains("cannot decode")
+            && !text.contains("writer stopped"),
+        "{text}"
+    );
+    assert!(files_in(&out).is_empty(), "{:?}", files_in(&out));
 }
 
 #[test]

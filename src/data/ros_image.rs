@@ -54,6 +54,48 @@ pub fn decode_compressed(msg: &Value) -> Result<RgbImage, ImageError> {
     Ok(img.into_rgb8())
 }
 
+/// A `CompressedImage` message decoded to RGB and lent to `use_image`: [`decode_compressed`]
+/// for pipelines that decode thousands of frames. A JPEG (what camera drivers publish) is decoded
+/// into a per-thread buffer that is reused from frame to frame, so no frame pays for allocating
+/// and clearing its ~1 MB of pixels; other formats are decoded as [`decode_compressed`] does.
+pub fn decode_compressed_with<R>(
+    msg: &Value,
+    use_image: impl FnOnce(&RgbImage) -> R,
+) -> Result<R, ImageError> {
+    use image::ImageDecoder;
+    thread_local! {
+        static PIXELS: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    let format = field(msg.str_at("format"), "format")?;
+    let data = field(msg.bytes_at("data"), "data")?;
+    if image::guess_format(data).ok() != Some(image::ImageFormat::Jpeg) {
+        return decode_compressed(msg).map(|img| use_image(&img));
+    }
+    let failed = |source| ImageError::Decode {
+        format: if format.is_empty() {
+            "compressed".into()
+        } else {
+            format.to_owned()
+        },
+        source,
+    };
+    let decoder =
+        image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(data)).map_err(failed)?;
+    if decoder.color_type() != image::ColorType::Rgb8 {
+        // Greyscale (or CMYK) JPEGs: the general path converts them.
+        return decode_compressed(msg).map(|img| use_image(&img));
+    }
+    let (w, h) = decoder.dimensions();
+    let mut pixels = PIXELS.with(|p| std::mem::take(&mut *p.borrow_mut()));
+    // Every byte is written by the decoder: the buffer is resized, not cleared, between frames.
+    pixels.resize(decoder.total_bytes() as usize, 0);
+    let decoded = decoder.read_image(&mut pixels).map_err(failed);
+    let img = RgbImage::from_raw(w, h, pixels).expect("w·h·3 bytes");
+    let out = decoded.map(|()| use_image(&img));
+    PIXELS.with(|p| *p.borrow_mut() = img.into_raw());
+    out
+}
+
 /// A raw `Image` message to RGB.
 pub fn decode_raw(msg: &Value) -> Result<RgbImage, ImageError> {
     let width = field(msg.u64_at("width"), "width")? as usize;
@@ -164,6 +206,20 @@ mod tests {
         ]);
         let img = decode_compressed(&msg).expect("jpeg");
         assert_eq!(img.dimensions(), (64, 32));
+        // The reused-buffer path gives the same pixels, also after a larger frame used it.
+        let big = image::RgbImage::from_pixel(128, 96, image::Rgb([9, 9, 9]));
+        let mut big_jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut big_jpeg, 95)
+            .encode_image(&big)
+            .expect("encode");
+        let big_msg = Value::structure([
+            ("format", Value::Str("jpeg".into())),
+            ("data", Value::Bytes(big_jpeg)),
+        ]);
+        let dims = decode_compressed_with(&big_msg, |i| i.dimensions()).expect("big");
+        assert_eq!(dims, (128, 96));
+        let lent = decode_compressed_with(&msg, |i| i.clone()).expect("lent");
+        assert_eq!(lent, img);
         // The centre square is exactly the green part.
         let sq = centre_square(&img, 16);
         assert_eq!(sq.dimensions(), (16, 16));
@@ -175,6 +231,10 @@ mod tests {
             ("data", Value::Bytes(vec![0xff, 0xd8, 0x00])),
         ]);
         assert!(decode_compressed(&bad)
+            .expect_err("broken")
+            .to_string()
+            .contains("jpeg"));
+        assert!(decode_compressed_with(&bad, |_| ())
             .expect_err("broken")
             .to_string()
             .contains("jpeg"));

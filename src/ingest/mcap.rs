@@ -22,7 +22,7 @@ use crate::data::cdr::Value;
 use crate::data::files::{check_collisions_by, collect_files, combine_hashes, output_path};
 use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWriter, FORMAT};
 use crate::data::libero::{DataError, LiberoFile};
-use crate::data::mcap_reader::{McapError, Message, Recording, Truncation};
+use crate::data::mcap_reader::{McapError, Message, ReadReport, Recording, Truncation};
 use crate::data::recording_layout::{Arm, GripperType, Layout, Resample};
 use crate::data::robot_demos::{
     self, compress_frame, CompressedFrame, FileInfo, RobotDemo, RobotDemosWriter,
@@ -929,7 +929,6 @@ fn write_images(
         .collect();
     topics.sort_unstable();
     topics.dedup();
-    let mut ordinal = vec![0usize; arms.len()];
     let mut batch: Vec<(usize, usize, Value, bool)> = Vec::with_capacity(DECODE_BATCH);
     let mut done = 0u64;
     // Decoding, cropping, resizing and compressing batch N+1 (on the rayon threads) overlaps
@@ -939,23 +938,25 @@ fn write_images(
         let decoded: Vec<Result<CompressedFrame, String>> = batch
             .par_iter()
             .map(|(a, _, v, compressed)| {
-                let img = if *compressed {
-                    ros_image::decode_compressed(v)
-                } else {
-                    ros_image::decode_raw(v)
-                }
-                .map_err(|e| format!("{}: {e}", arms[*a].spec.camera.image_topic))?;
+                let topic = &arms[*a].spec.camera.image_topic;
                 let (_, (cw, ch)) = data[*a].info.as_ref().expect("checked in scan");
-                if img.dimensions() != (*cw as u32, *ch as u32) {
-                    return Err(format!(
-                        "{}: image is {}×{} but {} says {cw}×{ch}",
-                        arms[*a].spec.camera.image_topic,
-                        img.width(),
-                        img.height(),
-                        arms[*a].spec.camera.info_topic
-                    ));
+                let frame = |img: &image::RgbImage| {
+                    if img.dimensions() != (*cw as u32, *ch as u32) {
+                        return Err(format!(
+                            "{topic}: image is {}×{} but {} says {cw}×{ch}",
+                            img.width(),
+                            img.height(),
+                            arms[*a].spec.camera.info_topic
+                        ));
+                    }
+                    Ok(compress_frame(&ros_image::centre_square(img, size as u32)))
+                };
+                if *compressed {
+                    ros_image::decode_compressed_with(v, frame)
+                } else {
+                    ros_image::decode_raw(v).map(|img| frame(&img))
                 }
-                Ok(compress_frame(&ros_image::centre_square(&img, size as u32)))
+                .map_err(|e| format!("{topic}: {e}"))?
             })
             .collect();
         // The first failure in message order.
@@ -992,7 +993,49 @@ fn write_images(
         progress(Stage::Images, done, total);
         Ok(())
     };
-    rec.read(&topics, &mut |msg| {
+    // The recording is read (chunk decompression, CDR decoding) on a thread of its own, so that
+    // it overlaps the decoding on the rayon threads instead of leaving them idle between batches.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, usize, Value, bool)>(2 * DECODE_BATCH);
+    std::thread::scope(|scope| {
+        let topics = &topics;
+        let reader = scope.spawn(move || send_images(rec, topics, arms, targets, &tx));
+        let mut written = Ok(());
+        for item in rx.iter() {
+            batch.push(item);
+            if batch.len() >= DECODE_BATCH {
+                written = flush(&mut batch, false);
+                if written.is_err() {
+                    break;
+                }
+            }
+        }
+        // Dropping the receiver stops a reader still sending (after a writer error).
+        drop(rx);
+        let read = reader
+            .join()
+            .unwrap_or_else(|p| std::panic::resume_unwind(p));
+        let no_data = |message| McapJobError::NoData {
+            file: rec.path().display().to_string(),
+            topic: topics.join(", "),
+            message,
+        };
+        written.map_err(no_data)?;
+        read?;
+        flush(&mut batch, true).map_err(no_data)
+    })
+}
+
+/// The image messages that frames use, in message order, each as (arm, ordinal on its topic,
+/// message, compressed?), sent to pass 2's writer; stops when the writer has hung up.
+fn send_images(
+    rec: &Recording,
+    topics: &[&str],
+    arms: &[Arm],
+    targets: &[HashMap<usize, Vec<(usize, usize)>>],
+    tx: &std::sync::mpsc::SyncSender<(usize, usize, Value, bool)>,
+) -> Result<ReadReport, McapError> {
+    let mut ordinal = vec![0usize; arms.len()];
+    rec.read(topics, &mut |msg| {
         for (a, arm) in arms.iter().enumerate() {
             if arm.spec.camera.image_topic != msg.topic {
                 continue;
@@ -1002,18 +1045,11 @@ fn write_images(
             if targets[a].contains_key(&o) {
                 let compressed = normalize_type_name(msg.type_name).as_deref()
                     == Some("sensor_msgs/msg/CompressedImage");
-                batch.push((a, o, msg.value.clone(), compressed));
+                // A closed channel: the writer stopped on an error, which it reports.
+                tx.send((a, o, msg.value.clone(), compressed))
+                    .map_err(|_| "the image writer stopped".to_string())?;
             }
         }
-        if batch.len() >= DECODE_BATCH {
-            flush(&mut batch, false)?;
-        }
         Ok(())
-    })?;
-    flush(&mut batch, true).map_err(|message| McapJobError::NoData {
-        file: rec.path().display().to_string(),
-        topic: topics.join(", "),
-        message,
-    })?;
-    Ok(())
+    })
 }
