@@ -259,15 +259,13 @@ pub(crate) fn open_group(
     group_path: &str,
     name: &str,
 ) -> Result<Group, DataError> {
-    let path = join(group_path, name);
-    if !group.link_exists(name) {
-        return Err(ctx.missing(shown(group_path), "group", name));
-    }
-    match group.loc_type_by_name(name) {
-        Ok(LocationType::Group) => group.group(name).map_err(|e| ctx.h5(&path, e)),
-        Ok(other) => Err(ctx.wrong_type(&path, "a group", format!("{other:?}"))),
-        Err(e) => Err(ctx.h5(&path, e)),
-    }
+    open_object(
+        group,
+        ctx,
+        (group_path, name),
+        LocationType::Group,
+        |g, n| g.group(n),
+    )
 }
 
 /// Opens the dataset `name` (may contain `/`) of `group` (at HDF5 path `group_path`).
@@ -277,13 +275,35 @@ pub(crate) fn open_dataset(
     group_path: &str,
     name: &str,
 ) -> Result<Dataset, DataError> {
+    open_object(
+        group,
+        ctx,
+        (group_path, name),
+        LocationType::Dataset,
+        |g, n| g.dataset(n),
+    )
+}
+
+/// Opens the object `name` of `group` (at HDF5 path `group_path`) that must be a `want` (a group
+/// or a dataset), with `get`; a missing object or one of another type is named in the error.
+fn open_object<T>(
+    group: &Group,
+    ctx: &Ctx,
+    (group_path, name): (&str, &str),
+    want: LocationType,
+    get: impl FnOnce(&Group, &str) -> hdf5::Result<T>,
+) -> Result<T, DataError> {
+    let (kind, article) = match want {
+        LocationType::Group => ("group", "a group"),
+        _ => ("dataset", "a dataset"),
+    };
     let path = join(group_path, name);
     if !group.link_exists(name) {
-        return Err(ctx.missing(shown(group_path), "dataset", name));
+        return Err(ctx.missing(shown(group_path), kind, name));
     }
     match group.loc_type_by_name(name) {
-        Ok(LocationType::Dataset) => group.dataset(name).map_err(|e| ctx.h5(&path, e)),
-        Ok(other) => Err(ctx.wrong_type(&path, "a dataset", format!("{other:?}"))),
+        Ok(t) if t == want => get(group, name).map_err(|e| ctx.h5(&path, e)),
+        Ok(other) => Err(ctx.wrong_type(&path, article, format!("{other:?}"))),
         Err(e) => Err(ctx.h5(&path, e)),
     }
 }
@@ -666,6 +686,16 @@ impl LiberoFile {
     /// A 2-D float dataset `data/<demo>/<name>` (e.g. `actions`, `obs/joint_states`) as f64,
     /// row-major, with its column count; checks T ≥ 1 and that every value is finite.
     pub fn read_matrix(&self, demo: &str, name: &str) -> Result<(Vec<f64>, usize), DataError> {
+        self.read_2d(demo, name, "[T, N] with T, N > 0")
+    }
+
+    /// [`LiberoFile::read_matrix`]'s body; `expected` describes the shape in errors.
+    fn read_2d(
+        &self,
+        demo: &str,
+        name: &str,
+        expected: &str,
+    ) -> Result<(Vec<f64>, usize), DataError> {
         let (group, gpath) = self.demo_group(demo)?;
         let ctx = &self.ctx;
         let path = join(&gpath, name);
@@ -673,7 +703,7 @@ impl LiberoFile {
         ensure_float(&ds, ctx, &path)?;
         let shape = ds.get_shape().map_err(|e| ctx.h5(&path, e))?;
         if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 {
-            return Err(ctx.shape(&path, "[T, N] with T, N > 0", &shape));
+            return Err(ctx.shape(&path, expected, &shape));
         }
         ensure_readable(ctx, &path, &shape)?;
         let v = ds.read_raw::<f64>().map_err(|e| ctx.h5(&path, e))?;
@@ -763,27 +793,7 @@ impl LiberoFile {
     /// The MuJoCo states `states [T, S]` of `demo` (LIBERO: `sim.get_state().flatten()` per
     /// frame), row-major, with S.
     pub fn read_states(&self, demo: &str) -> Result<(Vec<f64>, usize), DataError> {
-        let (group, gpath) = self.demo_group(demo)?;
-        let ctx = &self.ctx;
-        let path = join(&gpath, "states");
-        let ds = open_dataset(&group, ctx, &gpath, "states")?;
-        ensure_float(&ds, ctx, &path)?;
-        let shape = ds.get_shape().map_err(|e| ctx.h5(&path, e))?;
-        if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 {
-            return Err(ctx.shape(&path, "[T, S] with T, S > 0", &shape));
-        }
-        ensure_readable(ctx, &path, &shape)?;
-        let v = ds.read_raw::<f64>().map_err(|e| ctx.h5(&path, e))?;
-        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            return Err(DataError::NonFinite {
-                file: ctx.file.clone(),
-                path,
-                row: i / shape[1],
-                col: i % shape[1],
-                value: v[i],
-            });
-        }
-        Ok((v, shape[1]))
+        self.read_2d(demo, "states", "[T, S] with T, S > 0")
     }
 
     /// Opens (or reuses) the image dataset `obs/<view>_rgb` of `demo` and validates its shape.

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use crate::data::cdr::Value;
 use crate::data::files::{check_collisions_by, collect_files, combine_hashes, output_path};
-use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWriter, FORMAT};
+use crate::data::labels_file::DemoLabels;
 use crate::data::libero::{DataError, LiberoFile};
 use crate::data::mcap_reader::{McapError, Message, ReadReport, Recording, Truncation};
 use crate::data::recording_layout::{Arm, GripperType, Layout, Resample};
@@ -34,8 +34,8 @@ use crate::geometry::distortion::CameraModel;
 use crate::geometry::ur5e::UR_JOINTS;
 use crate::geometry::Ur5e;
 use crate::ingest::ur_track::{self, held, joints_at, nearest_at, pose_at, segments, Pick};
-use crate::label::job::JobError;
-use crate::label::{label_demo, preview, LabelConfig, LabelError, Scene, ViewCamera, ViewMount};
+use crate::label::job::{label_header, valid_fractions, write_label_file, JobError, Written};
+use crate::label::{label_demo, LabelConfig, LabelError, Scene, ViewCamera, ViewMount};
 
 /// What can go wrong turning one recording into training data.
 #[derive(Debug, thiserror::Error)]
@@ -729,19 +729,6 @@ fn add_demos(
     Ok((targets, n_images))
 }
 
-/// Per view, the fraction of frames whose label is valid.
-fn valid_fractions(built: &[Built], views: usize) -> Vec<f64> {
-    (0..views)
-        .map(|v| {
-            let (ok, n) = built.iter().fold((0usize, 0usize), |(ok, n), b| {
-                let m = &b.labels.views[v].valid;
-                (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
-            });
-            ok as f64 / n.max(1) as f64
-        })
-        .collect()
-}
-
 /// Label one recording into `out_dir`.
 pub fn label_recording(
     input: &Path,
@@ -837,7 +824,11 @@ pub fn label_recording(
 
     // The label file; if it cannot be written, the demo file goes too (it is useless alone).
     let labels = write_labels(&demos_path, &labels_path, &built, &views, s);
-    let (labels_path, previews, removed) = match labels {
+    let Written {
+        output: labels_path,
+        previews,
+        removed_temporaries: removed,
+    } = match labels {
         Ok(x) => x,
         Err(e) => {
             let _ = std::fs::remove_file(&demos_path);
@@ -846,7 +837,8 @@ pub fn label_recording(
     };
     removed_temporaries.extend(removed);
     let frames_total = built.iter().map(|b| b.labels.frames).sum();
-    let valid_fraction = valid_fractions(&built, views.len());
+    let labelled: Vec<&DemoLabels> = built.iter().map(|b| &b.labels).collect();
+    let valid_fraction = valid_fractions(labelled.iter().copied(), views.len());
     Ok(McapSummary {
         input: input.to_path_buf(),
         demos_file: demos_path,
@@ -869,43 +861,21 @@ fn write_labels(
     built: &[Built],
     views: &[String],
     s: &McapSettings,
-) -> Result<(PathBuf, Vec<PathBuf>, Vec<PathBuf>), McapJobError> {
-    let (bytes, mtime) = source_stats(demos_path)?;
+) -> Result<Written, McapJobError> {
     let hashes: Vec<u64> = built
         .iter()
         .map(|b| robot_demos::demo_hash(&b.demo.actions, &b.demo.joint_states))
         .collect();
-    let abs = std::fs::canonicalize(demos_path).map_err(io(demos_path))?;
-    let header = LabelHeader {
-        format: FORMAT.into(),
-        k: s.cfg.k,
-        h: s.cfg.horizon,
-        axis_length: s.cfg.axis_length,
-        views: views.to_vec(),
-        image_convention: "upright".into(),
-        source: demos_path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        source_path: abs.display().to_string(),
-        source_bytes: bytes,
-        source_mtime: mtime,
-        source_pose_hash: format!("{:016x}", combine_hashes(&hashes)),
-        d_min: s.cfg.validity.d_min,
-        max_off_axis_deg: s.cfg.validity.max_off_axis_deg,
-        knot_spacing: s.cfg.knot_spacing,
-        generator: format!("fram {}", env!("CARGO_PKG_VERSION")),
-    };
-    let mut lw = LabelWriter::create(labels_path, &header)?;
-    for b in built {
-        lw.write_demo(&b.labels)?;
-    }
-    let out_dir = labels_path.parent().unwrap_or(Path::new("."));
+    let header = label_header(demos_path, &s.cfg, views, combine_hashes(&hashes))?;
     let src = LiberoFile::open(demos_path)?;
     let labelled: Vec<DemoLabels> = built.iter().map(|b| b.labels.clone()).collect();
-    let previews = preview::write_previews(&src, &labelled, &header, out_dir, s.previews)?;
-    let removed = lw.removed_temporaries().to_vec();
-    Ok((lw.finish()?, previews, removed))
+    Ok(write_label_file(
+        labels_path,
+        &header,
+        &labelled,
+        &src,
+        s.previews,
+    )?)
 }
 
 /// Images decoded per parallel batch in pass 2.

@@ -7,7 +7,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use crate::data::files::{combine_hashes, output_path, FilesError};
-use crate::data::labels_file::{DemoLabels, LabelHeader, LabelWriter, FORMAT};
+use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWriter, FORMAT};
 use crate::data::libero::{DataError, DemoPoses, LiberoFile};
 use crate::geometry::{rotation::from_axis_angle, MjcfError};
 use crate::label::preview;
@@ -181,52 +181,22 @@ pub fn label_file(
         })
         .collect::<Result<_, _>>()?;
 
-    let meta = std::fs::metadata(input).map_err(io(input))?;
-    let mtime = meta
-        .modified()
-        .ok()
-        .and_then(|m| m.duration_since(std::time::UNIX_EPOCH).ok())
-        .map(|d| d.as_secs() as i64)
-        .unwrap_or(0);
-    let abs = std::fs::canonicalize(input).map_err(io(input))?;
-    let header = LabelHeader {
-        format: FORMAT.into(),
-        k: s.cfg.k,
-        h: s.cfg.horizon,
-        axis_length: s.cfg.axis_length,
-        views: s.views.clone(),
-        image_convention: "upright".into(),
-        source: file_name.clone(),
-        source_path: abs.display().to_string(),
-        source_bytes: meta.len(),
-        source_mtime: mtime,
-        source_pose_hash: format!("{:016x}", file_pose_hash(inputs.iter().map(|(p, _)| p))),
-        d_min: s.cfg.validity.d_min,
-        max_off_axis_deg: s.cfg.validity.max_off_axis_deg,
-        knot_spacing: s.cfg.knot_spacing,
-        generator: format!("fram {}", env!("CARGO_PKG_VERSION")),
-    };
+    let pose_hash = file_pose_hash(inputs.iter().map(|(p, _)| p));
+    let header = label_header(input, &s.cfg, &s.views, pose_hash)?;
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
-    let output = output_path(out_dir, input);
-    let mut w = LabelWriter::create(&output, &header)?;
-    for d in &labelled {
-        w.write_demo(d)?;
-    }
-    // Previews are rendered before the rename, so a failing preview leaves no label file either.
-    let previews = preview::write_previews(&src, &labelled, &header, out_dir, s.previews)?;
-    let removed_temporaries = w.removed_temporaries().to_vec();
-    let output = w.finish()?;
-
+    let Written {
+        output,
+        previews,
+        removed_temporaries,
+    } = write_label_file(
+        &output_path(out_dir, input),
+        &header,
+        &labelled,
+        &src,
+        s.previews,
+    )?;
     let frames = labelled.iter().map(|d| d.frames).sum();
-    let valid_fraction = (0..s.views.len())
-        .map(|v| {
-            let (ok, n) = labelled.iter().fold((0usize, 0usize), |(ok, n), d| {
-                let m = &d.views[v].valid;
-                (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
-            });
-            ok as f64 / n.max(1) as f64
-        })
-        .collect();
+    let valid_fraction = valid_fractions(&labelled, s.views.len());
     Ok(FileSummary {
         input: input.to_path_buf(),
         output,
@@ -236,4 +206,89 @@ pub fn label_file(
         previews,
         removed_temporaries,
     })
+}
+
+/// The header of a label file for `source` (its name, absolute path, size, mtime and pose hash)
+/// labelled with `cfg` over `views`: the one place both labelling jobs make it.
+pub fn label_header(
+    source: &Path,
+    cfg: &LabelConfig,
+    views: &[String],
+    pose_hash: u64,
+) -> Result<LabelHeader, JobError> {
+    let (source_bytes, source_mtime) = source_stats(source)?;
+    let abs = std::fs::canonicalize(source).map_err(io(source))?;
+    Ok(LabelHeader {
+        format: FORMAT.into(),
+        k: cfg.k,
+        h: cfg.horizon,
+        axis_length: cfg.axis_length,
+        views: views.to_vec(),
+        image_convention: "upright".into(),
+        source: source
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        source_path: abs.display().to_string(),
+        source_bytes,
+        source_mtime,
+        source_pose_hash: format!("{pose_hash:016x}"),
+        d_min: cfg.validity.d_min,
+        max_off_axis_deg: cfg.validity.max_off_axis_deg,
+        knot_spacing: cfg.knot_spacing,
+        generator: format!("fram {}", env!("CARGO_PKG_VERSION")),
+    })
+}
+
+/// A label file written by [`write_label_file`].
+#[derive(Debug, Clone)]
+pub struct Written {
+    /// The label file, in place.
+    pub output: PathBuf,
+    pub previews: Vec<PathBuf>,
+    /// Temporaries of this output that killed runs had left, removed.
+    pub removed_temporaries: Vec<PathBuf>,
+}
+
+/// The label writer of both jobs: `labelled` (in demo order) under `header` to `output`
+/// atomically, and `previews` pictures drawn on `src`'s frames beside it. The previews are
+/// rendered before the rename, so a failing preview leaves no label file either.
+pub fn write_label_file(
+    output: &Path,
+    header: &LabelHeader,
+    labelled: &[DemoLabels],
+    src: &LiberoFile,
+    previews: usize,
+) -> Result<Written, JobError> {
+    let mut w = LabelWriter::create(output, header)?;
+    for d in labelled {
+        w.write_demo(d)?;
+    }
+    let out_dir = output.parent().unwrap_or(Path::new("."));
+    let previews = preview::write_previews(src, labelled, header, out_dir, previews)?;
+    let removed_temporaries = w.removed_temporaries().to_vec();
+    Ok(Written {
+        output: w.finish()?,
+        previews,
+        removed_temporaries,
+    })
+}
+
+/// The fraction of valid label points per view (of `views`) over `labelled`.
+pub fn valid_fractions<'a>(
+    labelled: impl IntoIterator<Item = &'a DemoLabels> + Clone,
+    views: usize,
+) -> Vec<f64> {
+    (0..views)
+        .map(|v| {
+            let (ok, n) = labelled
+                .clone()
+                .into_iter()
+                .fold((0usize, 0usize), |(ok, n), d| {
+                    let m = &d.views[v].valid;
+                    (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
+                });
+            ok as f64 / n.max(1) as f64
+        })
+        .collect()
 }
