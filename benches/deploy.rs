@@ -5,7 +5,7 @@
 //! tiny one. Reports inference time per chunk, the command stream's period against the 2 ms
 //! controller period (p50/p99/max), and camera frame → first command using it.
 //! Run with `cargo bench --bench deploy`; the report is also written to `target/bench/deploy.md`.
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
@@ -14,18 +14,16 @@ use fram::policy::{build_from_file, Policy};
 use fram::robot::camera::{FrameSource, McapReplay};
 use fram::robot::deploy_config::DeployConfig;
 use fram::robot::session::{self, percentiles, SessionOptions, SessionSetup};
-use fram::robot::sim_controller::{SimController, SimControllerConfig};
+use fram::robot::sim_controller::SimController;
 use fram::train::config::ConfigFile;
 
-#[path = "../tests/common/cameras.rs"]
-mod cameras;
-use cameras::write_camera_recording;
+#[path = "../tests/common/mod.rs"]
+mod common;
+use common::cameras::write_camera_recording;
+use common::deploy::{at_sims, replay_cameras, sim};
+use common::root;
 
 const SECONDS: f64 = 12.0;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// A policy of `config`'s model with random weights (no downloads).
 fn policy(config: &Path) -> Policy {
@@ -48,25 +46,8 @@ fn policy(config: &Path) -> Policy {
 
 fn deploy_config(replay: &Path, sims: &[SimController]) -> DeployConfig {
     let path = root().join("configs/deploy_ur5e_dual.toml");
-    let mut text = std::fs::read_to_string(&path).expect("config");
-    for dev in ["/dev/video0", "/dev/video2"] {
-        text = text.replace(
-            &format!("camera = {{ device = \"{dev}\", width = 1920, height = 1080, fps = 30 }}"),
-            &format!("camera = {{ replay = \"{}\" }}", replay.display()),
-        );
-    }
-    for (host, sim) in ["192.168.1.101", "192.168.1.102"].iter().zip(sims) {
-        let e = sim.endpoints();
-        text = text.replace(
-            &format!("host = \"{host}\""),
-            &format!(
-                "host = \"127.0.0.1\"\nrtde_port = {}\nscript_port = {}\ngripper_port = {}",
-                e.rtde.port(),
-                e.script.port(),
-                e.gripper.port()
-            ),
-        );
-    }
+    let text = std::fs::read_to_string(&path).expect("config");
+    let text = at_sims(replay_cameras(text, replay), sims);
     DeployConfig::parse(&text, &path).expect("deploy config")
 }
 
@@ -75,18 +56,7 @@ fn ms(x: f64) -> f64 {
 }
 
 fn run(label: &str, model_config: &Path, replay: &Path, out: &mut String) {
-    let sims: Vec<SimController> = (0..2)
-        .map(|_| {
-            SimController::spawn(&SimControllerConfig {
-                rtde_port: 0,
-                script_port: 0,
-                gripper_port: 0,
-                dashboard_port: 0,
-                ..SimControllerConfig::default()
-            })
-            .expect("simulator")
-        })
-        .collect();
+    let sims: Vec<SimController> = (0..2).map(|_| sim()).collect();
     let cfg = deploy_config(replay, &sims);
     let (layout, arms) = Layout::load(&cfg.layout).expect("layout");
     let policy = policy(model_config);
@@ -155,14 +125,8 @@ fn main() {
         rayon::current_num_threads()
     );
     let tiny = dir.join("deploy_tiny.toml");
-    let t = std::fs::read_to_string(root().join("configs/tiny.toml"))
-        .expect("tiny")
-        .replace(
-            "views = [\"agentview\", \"eye_in_hand\"]",
-            "views = [\"left_wrist\", \"right_wrist\"]",
-        )
-        .replace("state_dim = 10 ", "state_dim = 20 ")
-        .replace("action_dim = 7 ", "action_dim = 14 ");
+    let t =
+        common::dual_arm(&std::fs::read_to_string(root().join("configs/tiny.toml")).expect("tiny"));
     std::fs::write(&tiny, t).expect("tiny config");
     run("tiny (64 px)", &tiny, &replay, &mut out);
     run(

@@ -8,7 +8,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fram::data::mcap_reader::Recording;
-use fram::robot::sim_controller::{SimController, SimControllerConfig};
+use fram::robot::sim_controller::SimController;
 use fram::robot::ProgramStatus;
 
 /// Sessions are real-time: on a 2-core machine two at once (each with inference, and simulators
@@ -23,6 +23,7 @@ fn turn() -> std::sync::MutexGuard<'static, ()> {
 
 mod common;
 use common::cameras::write_camera_recording;
+use common::deploy::{at_sims, replay_cameras, sim};
 use common::{bin, root, run, tiny_checkpoint, Arms};
 
 /// The shipped deploy config with the arms at `sims` (or anywhere for `--robot sim`), cameras
@@ -37,12 +38,7 @@ fn deploy_config(dir: &Path, replay: &Path, sims: Option<&[&SimController]>) -> 
             root().join("configs/ur5e_dual.toml").display()
         ),
     );
-    for dev in ["/dev/video0", "/dev/video2"] {
-        text = text.replace(
-            &format!("camera = {{ device = \"{dev}\", width = 1920, height = 1080, fps = 30 }}"),
-            &format!("camera = {{ replay = \"{}\" }}", replay.display()),
-        );
-    }
+    text = replay_cameras(text, replay);
     text = text.replace(
         "width = 1920, height = 1080, distortion_model",
         "width = 320, height = 240, distortion_model",
@@ -52,18 +48,7 @@ fn deploy_config(dir: &Path, replay: &Path, sims: Option<&[&SimController]>) -> 
         "k = [160.0, 0.0, 160.0, 0.0, 160.0, 120.0, 0.0, 0.0, 1.0]",
     );
     if let Some(sims) = sims {
-        for (host, sim) in ["192.168.1.101", "192.168.1.102"].iter().zip(sims) {
-            let e = sim.endpoints();
-            text = text.replace(
-                &format!("host = \"{host}\""),
-                &format!(
-                    "host = \"127.0.0.1\"\nrtde_port = {}\nscript_port = {}\ngripper_port = {}",
-                    e.rtde.port(),
-                    e.script.port(),
-                    e.gripper.port()
-                ),
-            );
-        }
+        text = at_sims(text, sims.iter().copied());
     }
     // This machine is a 2-vCPU VM whose vCPUs the host sometimes takes away for ~100 ms under load
     // (steal time): the servo program's 0.1 s watchdog would fire spuriously here.
@@ -76,17 +61,6 @@ fn deploy_config(dir: &Path, replay: &Path, sims: Option<&[&SimController]>) -> 
     let p = dir.join("deploy.toml");
     std::fs::write(&p, text).expect("write");
     p
-}
-
-fn sim() -> SimController {
-    SimController::spawn(&SimControllerConfig {
-        rtde_port: 0,
-        script_port: 0,
-        gripper_port: 0,
-        dashboard_port: 0,
-        ..SimControllerConfig::default()
-    })
-    .expect("simulator")
 }
 
 fn spawn_deploy(config: &Path, ckpt: &Path, extra: &[&str]) -> Child {

@@ -34,6 +34,13 @@ fn episodes_cmd(ckpt: &Path, out: &Path, episodes: usize, extra: &[&str]) -> Com
     c
 }
 
+/// `fram-eval replay` of the fixture's demos.
+fn replay_cmd() -> Command {
+    let mut c = bin("fram-eval");
+    c.arg("replay").arg("--demos").arg(fixture());
+    c
+}
+
 /// One short episode of LIBERO-Spatial task 0.
 fn short_episode(ckpt: &Path, out: &Path, extra: &[&str]) -> Output {
     run(&mut episodes_cmd(ckpt, out, 1, extra))
@@ -102,11 +109,7 @@ fn a_real_episode_is_recorded_summarised_and_skipped_on_rerun() {
 
 #[test]
 fn replaying_the_fixture_demos_reaches_success() {
-    let out = run(bin("fram-eval")
-        .arg("replay")
-        .arg("--demos")
-        .arg(fixture())
-        .arg("--json"));
+    let out = run(replay_cmd().arg("--json"));
     let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
@@ -128,10 +131,7 @@ fn replaying_the_fixture_demos_reaches_success() {
 fn replay_out_writes_a_rerendered_libero_file() {
     let tmp = tempfile::tempdir().expect("tmp");
     let dst = tmp.path().join("replayed.hdf5");
-    run(bin("fram-eval")
-        .arg("replay")
-        .arg("--demos")
-        .arg(fixture())
+    run(replay_cmd()
         .args(["--only", "demo_1", "--render", "96"])
         .arg("--out")
         .arg(&dst));
@@ -300,10 +300,7 @@ fn eval_worker_and_replay_writer_give_the_model_identical_inputs_for_one_state()
     const S: usize = 64;
     let tmp = tempfile::tempdir().expect("tmp");
     let dst = tmp.path().join("replayed.hdf5");
-    run(bin("fram-eval")
-        .arg("replay")
-        .arg("--demos")
-        .arg(fixture())
+    run(replay_cmd()
         .args(["--only", "demo_0", "--render", "64"])
         .arg("--out")
         .arg(&dst));

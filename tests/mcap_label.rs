@@ -332,6 +332,45 @@ fn files_in(dir: &Path) -> Vec<String> {
     common::files_in(dir)
 }
 
+/// A recording at `dir/{name}.mcap` whose right joint states pause from 1.0 to 1.4 s, labelled
+/// with the shipped layout into `out`, which must succeed: the recording, the layout and the
+/// output text.
+fn label_with_gap(dir: &Path, name: &str, out: &Path) -> (PathBuf, PathBuf, String) {
+    let rec = dir.join(format!("{name}.mcap"));
+    write_recording(
+        &rec,
+        Faults {
+            right_joint_gap: Some((1.0, 1.4)),
+            ..Faults::default()
+        },
+    );
+    let layout = write_layout(dir, |t| t);
+    let (ok, text) = label(&rec, &layout, out);
+    assert!(ok, "labelling {}: {text}", rec.display());
+    (rec, layout, text)
+}
+
+/// Labels `rec` into `out`, which must fail and leave `out` empty: the output text.
+fn label_fails(rec: &Path, layout: &Path, out: &Path) -> String {
+    let (ok, text) = label(rec, layout, out);
+    assert!(!ok, "labelling {} should fail: {text}", rec.display());
+    assert!(
+        files_in(out).is_empty(),
+        "labelling {} failed but wrote {:?}",
+        rec.display(),
+        files_in(out)
+    );
+    text
+}
+
+/// A recording with `faults` at `dir/{name}.mcap`, labelled into `dir/out_{name}`, which must
+/// fail and write nothing: the output text.
+fn label_faulty(dir: &Path, name: &str, faults: Faults, layout: &Path) -> String {
+    let rec = dir.join(format!("{name}.mcap"));
+    write_recording(&rec, faults);
+    label_fails(&rec, layout, &dir.join(format!("out_{name}")))
+}
+
 /// The timeline frame a stored stamp belongs to.
 fn frame_of(stamp_ns: i64) -> usize {
     let t = (stamp_ns as u64 - ns(0.0)) as f64 * 1e-9;
@@ -436,18 +475,8 @@ fn check_against_geometry(out: &Path, stem: &str, layout: &Path) -> (usize, [usi
 #[test]
 fn a_recording_becomes_labels_and_training_data_that_agree_with_the_geometry() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let rec = tmp.path().join("stack_cups.mcap");
-    write_recording(
-        &rec,
-        Faults {
-            right_joint_gap: Some((1.0, 1.4)),
-            ..Faults::default()
-        },
-    );
-    let layout = write_layout(tmp.path(), |t| t);
     let out = tmp.path().join("out");
-    let (ok, text) = label(&rec, &layout, &out);
-    assert!(ok, "{text}");
+    let (rec, layout, text) = label_with_gap(tmp.path(), "stack_cups", &out);
     // The gap in the right arm's joint states splits the recording in two demos, reported.
     assert!(text.contains("2 demos"), "{text}");
     assert!(
@@ -549,21 +578,15 @@ fn damaged_or_inconsistent_recordings_fail_naming_the_problem_and_write_nothing(
     let mid = b.len() / 2;
     b[mid..mid + 64].iter_mut().for_each(|x| *x ^= 0x5a);
     std::fs::write(&corrupt, &b).expect("write");
-    let out = tmp.path().join("out_corrupt");
-    let (ok, text) = label(&corrupt, &layout, &out);
-    assert!(!ok, "{text}");
+    let text = label_fails(&corrupt, &layout, &tmp.path().join("out_corrupt"));
     assert!(text.contains("corrupt.mcap"), "{text}");
-    assert!(files_in(&out).is_empty(), "{:?}", files_in(&out));
 
     // A topic the layout names but the recording lacks.
     let renamed = write_layout(tmp.path(), |t| {
         t.replace("/right/wrist_camera/camera_info", "/right/cam/info")
     });
-    let out = tmp.path().join("out_missing");
-    let (ok, text) = label(&good, &renamed, &out);
-    assert!(!ok, "{text}");
+    let text = label_fails(&good, &renamed, &tmp.path().join("out_missing"));
     assert!(text.contains("/right/cam/info"), "{text}");
-    assert!(files_in(&out).is_empty());
 
     // A topic of the wrong type.
     let wrong = write_layout(tmp.path(), |t| {
@@ -591,88 +614,50 @@ fn damaged_or_inconsistent_recordings_fail_naming_the_problem_and_write_nothing(
     );
 
     // A schema that does not parse (a type the file does not define).
-    let broken = tmp.path().join("schema.mcap");
-    write_recording(
-        &broken,
-        Faults {
-            broken_gripper_schema: true,
-            ..Faults::default()
-        },
-    );
-    let out = tmp.path().join("out_schema");
-    let (ok, text) = label(&broken, &layout, &out);
-    assert!(!ok, "{text}");
+    let faults = Faults {
+        broken_gripper_schema: true,
+        ..Faults::default()
+    };
+    let text = label_faulty(tmp.path(), "schema", faults, &layout);
     assert!(
         text.contains("/left/gripper/command") && text.contains("acme_msgs/Calibration"),
         "{text}"
     );
-    assert!(files_in(&out).is_empty());
 
     // An image stamped before the previous one: the topic and the time are named.
-    let back = tmp.path().join("back.mcap");
-    write_recording(
-        &back,
-        Faults {
-            stamp_back_at: Some(50),
-            ..Faults::default()
-        },
-    );
-    let out = tmp.path().join("out_back");
-    let (ok, text) = label(&back, &layout, &out);
-    assert!(!ok, "{text}");
+    let faults = Faults {
+        stamp_back_at: Some(50),
+        ..Faults::default()
+    };
+    let text = label_faulty(tmp.path(), "back", faults, &layout);
     assert!(
         text.contains("/left/wrist_camera/image/compressed") && text.contains("non-monotonic"),
         "{text}"
     );
-    assert!(files_in(&out).is_empty());
 
     // An image that does not decode, early in pass 2: the decoder's error names the topic (not
     // the reader, which it stops), and nothing is left behind.
-    let bad = tmp.path().join("bad_jpeg.mcap");
-    write_recording(
-        &bad,
-        Faults {
-            bad_jpeg_at: Some(3),
-            ..Faults::default()
-        },
-    );
-    let out = tmp.path().join("out_bad_jpeg");
-    let (ok, text) = label(&bad, &layout, &out);
-    assert!(!ok, "{text}");
+    let faults = Faults {
+        bad_jpeg_at: Some(3),
+        ..Faults::default()
+    };
+    let text = label_faulty(tmp.path(), "bad_jpeg", faults, &layout);
     assert!(
         text.contains("/right/wrist_camera/image/compressed")
             && text.contains("cannot decode")
             && !text.contains("writer stopped"),
         "{text}"
     );
-    assert!(files_in(&out).is_empty(), "{:?}", files_in(&out));
 }
 
 #[test]
 fn fram_train_trains_on_the_labelled_recording() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let rec = tmp.path().join("rec.mcap");
-    write_recording(
-        &rec,
-        Faults {
-            right_joint_gap: Some((1.0, 1.4)),
-            ..Faults::default()
-        },
-    );
-    let layout = write_layout(tmp.path(), |t| t);
     let data = tmp.path().join("data");
-    let (ok, text) = label(&rec, &layout, &data);
-    assert!(ok, "{text}");
+    label_with_gap(tmp.path(), "rec", &data);
     // The tiny model with the dual-arm shapes of configs/ur5e_dual_train.toml.
     let tiny = std::fs::read_to_string(root().join("configs/tiny.toml")).expect("tiny.toml");
-    let base = tiny.split("\n[data]").next().expect("text");
-    let base = base
-        .replace(
-            "views = [\"agentview\", \"eye_in_hand\"]",
-            "views = [\"left_wrist\", \"right_wrist\"]",
-        )
-        .replace("state_dim = 10 ", "state_dim = 20 ")
-        .replace("action_dim = 7 ", "action_dim = 14 ");
+    let base = common::dual_arm(tiny.split("\n[data]").next().expect("text"));
     assert!(
         base.contains("left_wrist")
             && base.contains("state_dim = 20")

@@ -3,25 +3,13 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
-use fram::model::{
-    checkpoint, euler_integrate, is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation,
-    Targets, Variant,
-};
+use fram::model::{checkpoint, euler_integrate, is_buffer, Fram, FramConfig, LossWeights, Variant};
+use fram::train::device_check::RandomBatch;
 
-struct Inputs {
-    images: Tensor,
-    state: Tensor,
-    tokens: Tensor,
-    emb: Tensor,
-    actions: Tensor,
-    mask: Tensor,
-    traj: Tensor,
-    valid: Tensor,
-    noise: Tensor,
-    tau: Tensor,
-}
+mod common;
 
-fn inputs(cfg: &FramConfig, b: usize, dev: &Device) -> Inputs {
+/// Random inputs of `b` samples: sample 0 padded after its last 3 steps, one invalid point.
+fn inputs(cfg: &FramConfig, b: usize, dev: &Device) -> RandomBatch {
     let v = cfg.views.len();
     let s = cfg.image_size;
     let r = |shape: &[usize]| Tensor::randn(0f32, 1.0, shape, dev).expect("randn");
@@ -29,42 +17,17 @@ fn inputs(cfg: &FramConfig, b: usize, dev: &Device) -> Inputs {
     mask[cfg.horizon - 3..cfg.horizon].fill(0.0); // padding after the end of sample 0
     let mut valid = vec![1f32; b * v * cfg.k];
     valid[2] = 0.0;
-    Inputs {
+    RandomBatch {
         images: Tensor::rand(0f32, 1.0, (b, v, 3, s, s), dev).expect("rand"),
         state: r(&[b, cfg.state_dim]),
-        tokens: r(&[b, 64, cfg.text.hidden_size]),
-        emb: r(&[b, cfg.text.hidden_size]),
+        text_tokens: r(&[b, 64, cfg.text.hidden_size]),
+        text_emb: r(&[b, cfg.text.hidden_size]),
         actions: r(&[b, cfg.horizon, cfg.action_dim]),
-        mask: Tensor::from_vec(mask, (b, cfg.horizon), dev).expect("mask"),
+        action_mask: Tensor::from_vec(mask, (b, cfg.horizon), dev).expect("mask"),
         traj: (r(&[b, v, cfg.k, 9]) * 0.5).expect("traj"),
-        valid: Tensor::from_vec(valid, (b, v, cfg.k), dev).expect("valid"),
-        noise: r(&[b, cfg.horizon, cfg.action_dim]),
+        traj_valid: Tensor::from_vec(valid, (b, v, cfg.k), dev).expect("valid"),
+        a0: r(&[b, cfg.horizon, cfg.action_dim]),
         tau: Tensor::rand(0f32, 1.0, b, dev).expect("tau"),
-    }
-}
-
-fn obs(i: &Inputs) -> Observation<'_> {
-    Observation {
-        images: &i.images,
-        state: &i.state,
-        text_tokens: &i.tokens,
-        text_emb: &i.emb,
-    }
-}
-
-fn targets(i: &Inputs) -> Targets<'_> {
-    Targets {
-        actions: &i.actions,
-        action_mask: &i.mask,
-        traj: &i.traj,
-        traj_valid: &i.valid,
-    }
-}
-
-fn flow(i: &Inputs) -> FlowNoise<'_> {
-    FlowNoise {
-        a0: &i.noise,
-        tau: &i.tau,
     }
 }
 
@@ -100,15 +63,18 @@ fn every_parameter_gets_a_gradient_and_the_predictor_none_from_actions() {
         let cfg = FramConfig::tiny(variant);
         let (m, vm) = build(&cfg);
         let i = inputs(&cfg, 2, &Device::Cpu);
-        let l = m
-            .loss(
-                &obs(&i),
-                &targets(&i),
-                &flow(&i),
+        // The training-mode loss with the default weights, on a fresh graph each call.
+        let loss = || {
+            m.loss(
+                &i.obs(),
+                &i.targets(),
+                &i.noise(),
                 &LossWeights::default(),
                 true,
             )
-            .expect("loss");
+            .expect("loss")
+        };
+        let l = loss();
         for (name, g) in grad_norms(&vm, &l.total) {
             let g = g.unwrap_or_else(|| panic!("{variant:?}: {name} gets no gradient"));
             assert!(
@@ -117,15 +83,7 @@ fn every_parameter_gets_a_gradient_and_the_predictor_none_from_actions() {
             );
         }
         // Action losses alone: the trajectory predictor (traj.*) must receive nothing.
-        let l = m
-            .loss(
-                &obs(&i),
-                &targets(&i),
-                &flow(&i),
-                &LossWeights::default(),
-                true,
-            )
-            .expect("loss");
+        let l = loss();
         let action = (&l.fm + &l.bc).expect("sum");
         let norms = grad_norms(&vm, &action);
         let mut predictor = 0;
@@ -182,25 +140,17 @@ fn checkpoint_round_trip_gives_identical_outputs() {
     let cfg = FramConfig::tiny(Variant::Fram);
     let (m, vm) = build(&cfg);
     let i = inputs(&cfg, 2, &Device::Cpu);
-    let (a, cond) = m.sample(&obs(&i), &i.noise).expect("sample");
+    let (a, cond) = m.sample(&i.obs(), &i.a0).expect("sample");
     let dir = tempfile::tempdir().expect("tmp");
     let name = dir.path().join("ckpt/last");
-    let meta = checkpoint::CheckpointMeta {
-        format: checkpoint::FORMAT.into(),
-        model: cfg.clone(),
-        text_weights: checkpoint::WeightSourceSpec::hub("google/siglip-base-patch16-224", "main"),
-        info: Default::default(),
-        // An untrained model: no data statistics to scale by.
-        normalization: Some(fram::model::normalize::Normalization::identity(
-            cfg.action_dim,
-            cfg.state_dim,
-        )),
-        images: None,
-    };
+    let meta = common::untrained_meta(
+        &cfg,
+        checkpoint::WeightSourceSpec::hub("google/siglip-base-patch16-224", "main"),
+    );
     checkpoint::save(&vm, &meta, &name).expect("save");
     let (m2, _, meta2) = checkpoint::load(&name, &Device::Cpu).expect("load");
     assert_eq!(meta2, meta);
-    let (b, cond2) = m2.sample(&obs(&i), &i.noise).expect("sample");
+    let (b, cond2) = m2.sample(&i.obs(), &i.a0).expect("sample");
     let diff = (a - b)
         .expect("sub")
         .abs()
@@ -210,20 +160,14 @@ fn checkpoint_round_trip_gives_identical_outputs() {
         .to_scalar::<f32>()
         .expect("scalar");
     assert_eq!(diff, 0.0);
-    let t1 = cond
-        .traj
-        .expect("traj")
-        .flatten_all()
-        .expect("f")
-        .to_vec1::<f32>()
-        .expect("v");
-    let t2 = cond2
-        .traj
-        .expect("traj")
-        .flatten_all()
-        .expect("f")
-        .to_vec1::<f32>()
-        .expect("v");
+    let traj = |t: Option<Tensor>| {
+        t.expect("traj")
+            .flatten_all()
+            .expect("f")
+            .to_vec1::<f32>()
+            .expect("v")
+    };
+    let (t1, t2) = (traj(cond.traj), traj(cond2.traj));
     assert_eq!(t1, t2);
     // No temporary files are left behind.
     let left: Vec<_> = std::fs::read_dir(dir.path().join("ckpt"))
@@ -283,10 +227,10 @@ fn half_precision_compute_follows_f32_with_f32_master_weights() {
     let w = LossWeights::default();
     // Eval mode, so batch-norm statistics do not move between the two passes.
     let l32 = m32
-        .loss(&obs(&i), &targets(&i), &flow(&i), &w, false)
+        .loss(&i.obs(), &i.targets(), &i.noise(), &w, false)
         .expect("loss");
     let l16 = m16
-        .loss(&obs(&i), &targets(&i), &flow(&i), &w, false)
+        .loss(&i.obs(), &i.targets(), &i.noise(), &w, false)
         .expect("loss");
     let scalar = |t: &Tensor| t.to_scalar::<f32>().expect("scalar");
     assert_eq!(l16.total.dtype(), DType::F32, "losses are f32");
@@ -312,8 +256,8 @@ fn half_precision_compute_follows_f32_with_f32_master_weights() {
     assert!((n16 / n32 - 1.0).abs() < 0.05, "grad norm {n32} vs {n16}");
 
     // Inference in half precision returns f32 chunks and trajectories close to the f32 ones.
-    let (a32, c32) = m32.sample(&obs(&i), &i.noise).expect("sample");
-    let (a16, c16) = m16.sample(&obs(&i), &i.noise).expect("sample");
+    let (a32, c32) = m32.sample(&i.obs(), &i.a0).expect("sample");
+    let (a16, c16) = m16.sample(&i.obs(), &i.a0).expect("sample");
     assert_eq!(a16.dtype(), DType::F32);
     let max_diff = |x: &Tensor, y: &Tensor| {
         scalar(
@@ -341,8 +285,8 @@ fn sampling_with_the_flow_step_cache_equals_euler_over_the_uncached_velocity() {
         let cfg = FramConfig::tiny(variant);
         let (m, _) = build(&cfg);
         let i = inputs(&cfg, 2, &Device::Cpu);
-        let (a, cond) = m.sample(&obs(&i), &i.noise).expect("sample");
-        let b = euler_integrate(&i.noise, cfg.flow_steps, |x, tau| {
+        let (a, cond) = m.sample(&i.obs(), &i.a0).expect("sample");
+        let b = euler_integrate(&i.a0, cfg.flow_steps, |x, tau| {
             let tau = Tensor::full(tau as f32, 2, &Device::Cpu)?;
             m.velocity(&cond, x, &tau)
         })

@@ -7,7 +7,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use fram::data::dataset::{Dataset, Expect, SampleRef};
 use fram::data::libero::LiberoFile;
 use fram::label::job::{label_file, JobSettings};
-use fram::model::checkpoint::{self, CheckpointMeta, WeightSourceSpec};
+use fram::model::checkpoint::{self, WeightSourceSpec};
 use fram::model::init::seeded_var_builder;
 use fram::model::toy_text::toy_text_encoder;
 use fram::model::{
@@ -111,18 +111,7 @@ fn tiny_model_overfits_a_fixture_batch_and_serves_it() {
 
     // Save, load through the inference API, act on fixture frames.
     let name = tmp.path().join("ckpt/tiny");
-    let meta = CheckpointMeta {
-        format: checkpoint::FORMAT.into(),
-        model: cfg.clone(),
-        text_weights: WeightSourceSpec::random(0),
-        info: Default::default(),
-        // An untrained model: no data statistics to scale by.
-        normalization: Some(fram::model::normalize::Normalization::identity(
-            cfg.action_dim,
-            cfg.state_dim,
-        )),
-        images: None,
-    };
+    let meta = common::untrained_meta(&cfg, WeightSourceSpec::random(0));
     checkpoint::save(&varmap, &meta, &name).expect("save");
     let policy = Policy::from_checkpoint(&name, &dev).expect("policy");
     let agent = src.read_frame("demo_0", "agentview", 10).expect("frame");

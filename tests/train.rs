@@ -27,26 +27,30 @@ fn setup(extra: &str) -> (tempfile::TempDir, PathBuf) {
     (tmp, path)
 }
 
+/// `setup("")` with a metrics line every step.
+fn setup_metrics_every_step() -> (tempfile::TempDir, PathBuf) {
+    let (tmp, cfg) = setup("");
+    let text = std::fs::read_to_string(&cfg).expect("cfg");
+    std::fs::write(
+        &cfg,
+        text.replace("metrics_every = 10", "metrics_every = 1"),
+    )
+    .expect("w");
+    (tmp, cfg)
+}
+
 fn fram_train() -> Command {
     common::bin("fram-train")
 }
 
 fn train(config: &Path, run: &Path, args: &[&str]) -> (bool, String) {
-    let out = fram_train()
-        .arg("--config")
-        .arg(config)
-        .arg("--run-dir")
-        .arg(run)
-        .args(args)
-        .output()
-        .expect("fram-train runs");
-    (
-        out.status.success(),
-        format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ),
+    common::run(
+        fram_train()
+            .arg("--config")
+            .arg(config)
+            .arg("--run-dir")
+            .arg(run)
+            .args(args),
     )
 }
 
@@ -60,13 +64,7 @@ fn metrics(run: &Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn tiny_run_learns_writes_metrics_and_checkpoints_that_serve() {
-    let (tmp, cfg) = setup("");
-    let text = std::fs::read_to_string(&cfg).expect("cfg");
-    std::fs::write(
-        &cfg,
-        text.replace("metrics_every = 10", "metrics_every = 1"),
-    )
-    .expect("w");
+    let (tmp, cfg) = setup_metrics_every_step();
     let run = tmp.path().join("run");
     let (ok, text) = train(&cfg, &run, &["--steps", "40"]);
     assert!(ok, "{text}");
@@ -125,13 +123,7 @@ fn tiny_run_learns_writes_metrics_and_checkpoints_that_serve() {
 
 #[test]
 fn resume_continues_exactly() {
-    let (tmp, cfg) = setup("");
-    let text = std::fs::read_to_string(&cfg).expect("cfg");
-    std::fs::write(
-        &cfg,
-        text.replace("metrics_every = 10", "metrics_every = 1"),
-    )
-    .expect("w");
+    let (tmp, cfg) = setup_metrics_every_step();
     assert_eq!(ConfigFile::load(&cfg).expect("cfg").train.metrics_every, 1);
     let one = tmp.path().join("one");
     let two = tmp.path().join("two");

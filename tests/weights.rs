@@ -13,6 +13,8 @@ use fram::model::toy_text::tokenizer_json;
 use fram::model::{FramConfig, Variant};
 use fram::policy::build_from_file;
 
+mod common;
+
 fn dir_spec(p: &std::path::Path) -> WeightSourceSpec {
     WeightSourceSpec {
         repo: None,
@@ -92,18 +94,7 @@ fn config_weights_load_into_the_model() {
         embedded.dir.as_deref(),
         Some(std::path::Path::new("ckpt.text"))
     );
-    let meta = checkpoint::CheckpointMeta {
-        format: checkpoint::FORMAT.into(),
-        model: cfg.clone(),
-        text_weights: embedded,
-        info: Default::default(),
-        // An untrained model: no data statistics to scale by.
-        normalization: Some(fram::model::normalize::Normalization::identity(
-            cfg.action_dim,
-            cfg.state_dim,
-        )),
-        images: None,
-    };
+    let meta = common::untrained_meta(&cfg, embedded);
     checkpoint::save(&varmap, &meta, &name).expect("save");
 
     // A missing file is named…

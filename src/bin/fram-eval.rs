@@ -142,38 +142,7 @@ enum Cmd {
     /// at --render px, frame t = the observation before actions[t]. Re-running skips tasks whose
     /// file already has --episodes demos and resumes the others: an interrupted task's demos are
     /// kept in OUT/<task>_demo.hdf5.partial and collection goes on at the next attempt.
-    Collect {
-        /// libero_spatial, libero_object, ... (tasks whose goal is one On/In predicate).
-        #[arg(long, value_enum, value_name = "SUITE")]
-        suite: Suite,
-        /// Only these task ids (comma-separated; default all of the suite).
-        #[arg(long, value_delimiter = ',')]
-        tasks: Option<Vec<usize>>,
-        /// Successful demos per task.
-        #[arg(long, default_value_t = 50)]
-        episodes: usize,
-        /// Image size of both cameras.
-        #[arg(long, default_value_t = 128)]
-        render: usize,
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
-        /// Seed of the first attempt (attempt a resets with seed + a).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Attempts per task (default 3 × --episodes); a task whose first 10 attempts all fail is
-        /// given up.
-        #[arg(long)]
-        max_attempts: Option<usize>,
-        /// Step limit of one expert episode.
-        #[arg(long, default_value_t = 400)]
-        max_steps: usize,
-        /// Simulator processes.
-        #[arg(long, default_value_t = 1)]
-        workers: usize,
-        #[command(flatten)]
-        sim: SimArgs,
-    },
+    Collect(CollectArgs),
     /// Build one summary from several output directories (e.g. the shards of a cluster job).
     Merge {
         /// Output directories of fram-eval runs.
@@ -185,13 +154,44 @@ enum Cmd {
     },
 }
 
+// The arguments of `fram-eval collect` (its help text is the doc comment of `Cmd::Collect`).
+#[derive(Args)]
+struct CollectArgs {
+    /// libero_spatial, libero_object, ... (tasks whose goal is one On/In predicate).
+    #[arg(long, value_enum, value_name = "SUITE")]
+    suite: Suite,
+    /// Only these task ids (comma-separated; default all of the suite).
+    #[arg(long, value_delimiter = ',')]
+    tasks: Option<Vec<usize>>,
+    /// Successful demos per task.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Image size of both cameras.
+    #[arg(long, default_value_t = 128)]
+    render: usize,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of the first attempt (attempt a resets with seed + a).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Attempts per task (default 3 × --episodes); a task whose first 10 attempts all fail is
+    /// given up.
+    #[arg(long)]
+    max_attempts: Option<usize>,
+    /// Step limit of one expert episode.
+    #[arg(long, default_value_t = 400)]
+    max_steps: usize,
+    /// Simulator processes.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    #[command(flatten)]
+    sim: SimArgs,
+}
+
 fn main() -> ExitCode {
-    // Before any thread starts: candle's thread count from the environment, not from
-    // /proc/cpuinfo on every matmul (see model::threads).
-    fram::model::threads::fix_thread_count();
-    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
-    fram::model::heap::keep_freed_memory();
-    fram::data::disable_hdf5_file_locking();
+    // Before any thread starts (see data::startup).
+    fram::data::startup::prepare_process();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Replay {
@@ -213,33 +213,7 @@ fn main() -> ExitCode {
             json,
             &sim,
         ),
-        Some(Cmd::Collect {
-            suite,
-            tasks,
-            episodes,
-            render,
-            out,
-            seed,
-            max_attempts,
-            max_steps,
-            workers,
-            sim,
-        }) => suite_name(suite).and_then(|suite| {
-            collect_cmd(
-                CollectOptions {
-                    suite,
-                    tasks,
-                    episodes,
-                    render,
-                    out,
-                    seed,
-                    max_attempts,
-                    max_steps,
-                    workers,
-                },
-                &sim,
-            )
-        }),
+        Some(Cmd::Collect(a)) => collect_cmd(a),
         Some(Cmd::Merge { dirs, out }) => merge(&dirs, &out),
         None => evaluate(cli.eval),
     };
@@ -693,8 +667,19 @@ impl CollectProgress for CollectBar {
     }
 }
 
-fn collect_cmd(opts: CollectOptions, sim: &SimArgs) -> Result<ExitCode> {
-    let setup = worker_setup(sim, Flavour::Libero, Some(opts.out.join("workers")))?;
+fn collect_cmd(a: CollectArgs) -> Result<ExitCode> {
+    let opts = CollectOptions {
+        suite: suite_name(a.suite)?,
+        tasks: a.tasks,
+        episodes: a.episodes,
+        render: a.render,
+        out: a.out,
+        seed: a.seed,
+        max_attempts: a.max_attempts,
+        max_steps: a.max_steps,
+        workers: a.workers,
+    };
+    let setup = worker_setup(&a.sim, Flavour::Libero, Some(opts.out.join("workers")))?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;

@@ -206,15 +206,7 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
                         valid.join(", ")
                     ),
                 );
-                for p in &s.previews {
-                    say(&bar, format!("      preview {}", p.display()));
-                }
-                for p in &s.removed_temporaries {
-                    say(
-                        &bar,
-                        format!("      removed {}, left by a killed run", p.display()),
-                    );
-                }
+                say_written(&bar, &s.previews, &s.removed_temporaries);
             }
             Err(e) => {
                 failed += 1;
@@ -303,15 +295,7 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
                 if let Some(t) = &s.truncated {
                     say(&bar, format!("      truncated recording: {t}"));
                 }
-                for p in &s.previews {
-                    say(&bar, format!("      preview {}", p.display()));
-                }
-                for p in &s.removed_temporaries {
-                    say(
-                        &bar,
-                        format!("      removed {}, left by a killed run", p.display()),
-                    );
-                }
+                say_written(&bar, &s.previews, &s.removed_temporaries);
             }
             Err(e) => {
                 failed += 1;
@@ -336,6 +320,20 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
 /// Print a line above the progress bar (also when the bar is hidden, e.g. not a terminal).
 fn say(bar: &ProgressBar, line: String) {
     bar.suspend(|| println!("{line}"));
+}
+
+/// The last lines of a labelled input: the previews drawn and the temporaries of killed runs
+/// removed.
+fn say_written(bar: &ProgressBar, previews: &[PathBuf], removed_temporaries: &[PathBuf]) {
+    for p in previews {
+        say(bar, format!("      preview {}", p.display()));
+    }
+    for p in removed_temporaries {
+        say(
+            bar,
+            format!("      removed {}, left by a killed run", p.display()),
+        );
+    }
 }
 
 fn find_source(a: &InspectArgs, recorded: &str, name: &str) -> Result<PathBuf> {

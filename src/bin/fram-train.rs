@@ -122,12 +122,8 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    // Before any thread starts: candle's thread count from the environment, not from
-    // /proc/cpuinfo on every matmul (see model::threads).
-    fram::model::threads::fix_thread_count();
-    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
-    fram::model::heap::keep_freed_memory();
-    fram::data::disable_hdf5_file_locking();
+    // Before any thread starts (see data::startup).
+    fram::data::startup::prepare_process();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Params { config }) => params(&config),

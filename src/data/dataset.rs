@@ -335,16 +335,9 @@ impl Dataset {
         self.native_size
     }
 
-    /// [`Dataset::batch`] with the state and the valid action steps normalised by
-    /// [`Dataset::normalization`] (padded steps stay 0): what the model trains on.
-    pub fn batch_normalized(
-        &self,
-        samples: &[SampleRef],
-        size: usize,
-        augment: Option<(&AugmentConfig, u64)>,
-        salt: u64,
-    ) -> Result<BatchData, DatasetError> {
-        let mut b = self.batch(samples, size, augment, salt)?;
+    /// Normalises a [`Dataset::batch`] in place by [`Dataset::normalization`]: the state and the
+    /// valid action steps (padded steps stay 0). What the model trains on.
+    pub fn normalize_batch(&self, b: &mut BatchData) {
         self.norm.state.normalize(&mut b.state);
         let da = b.action_dim;
         for (row, m) in b.actions.chunks_mut(da).zip(&b.action_mask) {
@@ -352,7 +345,6 @@ impl Dataset {
                 self.norm.action.normalize(row);
             }
         }
-        Ok(b)
     }
 
     pub fn train_samples(&self) -> &[SampleRef] {

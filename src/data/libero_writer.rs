@@ -281,17 +281,24 @@ impl LiberoWriter {
 
     /// Writes `num_demos`/`total`, closes and renames the file into place.
     pub fn finish(self) -> Result<PathBuf, DataError> {
-        let ctx = self.h5.ctx();
-        let data = self
-            .h5
-            .file()?
-            .group("data")
-            .map_err(|e| ctx.h5("data", e))?;
-        put_attr(&data, ctx, "num_demos", &(self.demos as i64))?;
-        put_attr(&data, ctx, "total", &(self.total as i64))?;
-        drop(data);
-        self.h5.commit()
+        commit_with_counts(self.h5, self.demos, self.total)
     }
+}
+
+/// The last step of a writer of LIBERO's layout (this one and
+/// [`RobotDemosWriter`](super::robot_demos::RobotDemosWriter)): writes `data`'s `num_demos` and
+/// `total` (frames), closes the file and renames it into place.
+pub(super) fn commit_with_counts(
+    h5: TempH5File,
+    demos: usize,
+    total: usize,
+) -> Result<PathBuf, DataError> {
+    let ctx = h5.ctx();
+    let data = h5.file()?.group("data").map_err(|e| ctx.h5("data", e))?;
+    put_attr(&data, ctx, "num_demos", &(demos as i64))?;
+    put_attr(&data, ctx, "total", &(total as i64))?;
+    drop(data);
+    h5.commit()
 }
 
 #[cfg(test)]

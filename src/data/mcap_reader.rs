@@ -936,12 +936,7 @@ impl<'r> Scanner<'r> {
         };
         while let Some(event) = reader.next_event() {
             match event {
-                Ok(LinearReadEvent::ReadRequest(n)) => {
-                    let k = n.min(input.len());
-                    reader.insert(k).copy_from_slice(&input[..k]);
-                    reader.notify_read(k);
-                    input = &input[k..];
-                }
+                Ok(LinearReadEvent::ReadRequest(n)) => feed(&mut reader, &mut input, n),
                 Ok(LinearReadEvent::Record { opcode, data }) => {
                     let rec = mcap::parse_record(opcode, data).map_err(|e| damage(&e))?;
                     self.visit(&rec, visit)?;
@@ -1050,6 +1045,15 @@ impl<'r> Scanner<'r> {
     }
 }
 
+/// Answers a [`LinearReadEvent::ReadRequest`] for `n` bytes with the next bytes of `input` (fewer
+/// at its end), which it advances past them.
+fn feed(reader: &mut SansIoReader, input: &mut &[u8], n: usize) {
+    let k = n.min(input.len());
+    reader.insert(k).copy_from_slice(&input[..k]);
+    reader.notify_read(k);
+    *input = &input[k..];
+}
+
 /// A reader for one whole chunk record (no file magic), CRCs checked, records up to `limit`.
 fn chunk_record_reader(limit: usize) -> SansIoReader {
     SansIoReader::new_with_options(
@@ -1068,12 +1072,7 @@ fn chunk_decodes(whole: &[u8], header: &records::ChunkHeader) -> bool {
     let mut input = whole;
     while let Some(event) = reader.next_event() {
         match event {
-            Ok(LinearReadEvent::ReadRequest(n)) => {
-                let k = n.min(input.len());
-                reader.insert(k).copy_from_slice(&input[..k]);
-                reader.notify_read(k);
-                input = &input[k..];
-            }
+            Ok(LinearReadEvent::ReadRequest(n)) => feed(&mut reader, &mut input, n),
             // The CRC is checked before the first record comes out.
             Ok(LinearReadEvent::Record { .. }) => return true,
             Err(_) => return false,
@@ -1333,6 +1332,19 @@ mod tests {
             .1
     }
 
+    /// Channels `/left/joint_states` and `/left/image/compressed` (JPEG).
+    fn left_joints_and_image<W: std::io::Write + std::io::Seek>(
+        w: &mut RecordingWriter<W>,
+    ) -> (u16, u16) {
+        let js = w
+            .add_ros2_channel("/left/joint_states", JS, schemas::JOINT_STATE)
+            .unwrap();
+        let img = w
+            .add_ros2_channel("/left/image/compressed", JPEG, schemas::COMPRESSED_IMAGE)
+            .unwrap();
+        (js, img)
+    }
+
     /// A dual-arm style recording of `steps` steps at 30 Hz (images every 3rd step).
     fn sample(options: &WriterOptions, steps: usize) -> (Vec<u8>, Written) {
         let mut w = RecordingWriter::in_memory(options).unwrap();
@@ -1460,12 +1472,7 @@ mod tests {
         let path = dir.path().join("rec.mcap");
         let options = WriterOptions::new(ChunkCompression::Zstd).chunk_size(4 << 10);
         let mut w = RecordingWriter::create(&path, &options).unwrap();
-        let js = w
-            .add_ros2_channel("/left/joint_states", JS, schemas::JOINT_STATE)
-            .unwrap();
-        let img = w
-            .add_ros2_channel("/left/image/compressed", JPEG, schemas::COMPRESSED_IMAGE)
-            .unwrap();
+        let (js, img) = left_joints_and_image(&mut w);
         for k in 0..40 {
             let t = T0 + k as u64 * DT;
             w.write(js, t, &joint_state(t, k)).unwrap();
@@ -1494,12 +1501,7 @@ mod tests {
         // the summary's chunk index to skip the other topic's chunks.
         let options = WriterOptions::new(ChunkCompression::Zstd).chunk_size(2 << 10);
         let mut w = RecordingWriter::in_memory(&options).unwrap();
-        let js = w
-            .add_ros2_channel("/left/joint_states", JS, schemas::JOINT_STATE)
-            .unwrap();
-        let img = w
-            .add_ros2_channel("/left/image/compressed", JPEG, schemas::COMPRESSED_IMAGE)
-            .unwrap();
+        let (js, img) = left_joints_and_image(&mut w);
         for k in 0..50 {
             w.write(js, T0 + k * DT, &joint_state(T0 + k * DT, k as usize))
                 .unwrap();

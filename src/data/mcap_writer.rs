@@ -452,6 +452,31 @@ impl<W: Write + Seek> McapWriter<W> {
     }
 }
 
+/// A `geometry_msgs/msg/Pose` at `position` with the identity orientation (the points of a
+/// `PoseArray` trajectory).
+pub fn identity_pose(position: [f64; 3]) -> Value {
+    let [x, y, z] = position;
+    Value::structure([
+        (
+            "position",
+            Value::structure([
+                ("x", Value::F64(x)),
+                ("y", Value::F64(y)),
+                ("z", Value::F64(z)),
+            ]),
+        ),
+        (
+            "orientation",
+            Value::structure([
+                ("x", Value::F64(0.0)),
+                ("y", Value::F64(0.0)),
+                ("z", Value::F64(0.0)),
+                ("w", Value::F64(1.0)),
+            ]),
+        ),
+    ])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -502,27 +527,7 @@ mod tests {
         let pa = "geometry_msgs/msg/PoseArray";
         let reg = registry(pa, schemas::POSE_ARRAY);
         let mut v = cdr::default_value(&reg, pa).unwrap();
-        let pose = |x: f64| {
-            Value::structure([
-                (
-                    "position",
-                    Value::structure([
-                        ("x", Value::F64(x)),
-                        ("y", Value::F64(2.0)),
-                        ("z", Value::F64(3.0)),
-                    ]),
-                ),
-                (
-                    "orientation",
-                    Value::structure([
-                        ("x", Value::F64(0.0)),
-                        ("y", Value::F64(0.0)),
-                        ("z", Value::F64(0.0)),
-                        ("w", Value::F64(1.0)),
-                    ]),
-                ),
-            ])
-        };
+        let pose = |x: f64| identity_pose([x, 2.0, 3.0]);
         v.set("poses", Value::List(vec![pose(1.0), pose(-1.0)]))
             .unwrap();
         v.set("header.frame_id", "base".into()).unwrap();

@@ -14,6 +14,7 @@ pub mod resize;
 pub mod robot_demos;
 pub mod ros_image;
 pub mod ros_msg;
+pub mod startup;
 pub mod task;
 pub(crate) mod toml_file;
 

@@ -373,16 +373,7 @@ impl RobotDemosWriter {
         // The image datasets must be closed before the file is.
         let n_demos = self.demos.len();
         self.demos.clear();
-        let ctx = self.h5.ctx();
-        let data = self
-            .h5
-            .file()?
-            .group("data")
-            .map_err(|e| ctx.h5("data", e))?;
-        put_attr(&data, ctx, "num_demos", &(n_demos as i64))?;
-        put_attr(&data, ctx, "total", &(self.total as i64))?;
-        drop(data);
-        self.h5.commit()
+        super::libero_writer::commit_with_counts(self.h5, n_demos, self.total)
     }
 }
 

@@ -1006,17 +1006,27 @@ float64[] effort
         };
     }
 
-    macro_rules! compressed_image_def {
+    /// The `header` field of both image messages, with its comment as upstream writes it.
+    macro_rules! image_header_field {
         () => {
-            "# This message contains a compressed image.
-
-std_msgs/Header header # Header timestamp should be acquisition time of image
+            "std_msgs/Header header # Header timestamp should be acquisition time of image
                              # Header frame_id should be optical frame of camera
                              # origin of frame should be optical center of cameara
                              # +x should point to the right in the image
                              # +y should point down in the image
                              # +z should point into to plane of the image
+"
+        };
+    }
 
+    macro_rules! compressed_image_def {
+        () => {
+            concat!(
+                "# This message contains a compressed image.
+
+",
+                image_header_field!(),
+                "
 string format                # Specifies the format of the data
                              # Acceptable values differ by the image transport used:
                              # - compressed_image_transport:
@@ -1050,21 +1060,19 @@ string format                # Specifies the format of the data
 
 uint8[] data                 # Compressed image buffer
 "
+            )
         };
     }
 
     macro_rules! image_def {
         () => {
-            "# This message contains an uncompressed image
+            concat!(
+                "# This message contains an uncompressed image
 # (0, 0) is at top-left corner of image
 
-std_msgs/Header header # Header timestamp should be acquisition time of image
-                             # Header frame_id should be optical frame of camera
-                             # origin of frame should be optical center of cameara
-                             # +x should point to the right in the image
-                             # +y should point down in the image
-                             # +z should point into to plane of the image
-                             # If the frame_id here and the frame_id of the CameraInfo
+",
+                image_header_field!(),
+                "                             # If the frame_id here and the frame_id of the CameraInfo
                              # message associated with the image conflict
                              # the behavior is undefined
 
@@ -1082,6 +1090,7 @@ uint8 is_bigendian    # is this data bigendian?
 uint32 step           # Full row length in bytes
 uint8[] data          # actual matrix data, size is (step * rows)
 "
+            )
         };
     }
 
@@ -1323,16 +1332,25 @@ float64 w 1
         sep!("sensor_msgs/RegionOfInterest"),
         region_of_interest_def!()
     );
+    /// What `geometry_msgs/Pose` refers to.
+    macro_rules! pose_deps {
+        () => {
+            concat!(
+                sep!("geometry_msgs/Point"),
+                point_def!(),
+                sep!("geometry_msgs/Quaternion"),
+                quaternion_def!()
+            )
+        };
+    }
+
     /// `geometry_msgs/msg/PoseStamped`.
     pub const POSE_STAMPED: &str = concat!(
         pose_stamped_def!(),
         header_deps!(),
         sep!("geometry_msgs/Pose"),
         pose_def!(),
-        sep!("geometry_msgs/Point"),
-        point_def!(),
-        sep!("geometry_msgs/Quaternion"),
-        quaternion_def!()
+        pose_deps!()
     );
 
     macro_rules! pose_array_def {
@@ -1355,23 +1373,14 @@ Pose[] poses
     /// `geometry_msgs/msg/Quaternion`.
     pub const QUATERNION: &str = quaternion_def!();
     /// `geometry_msgs/msg/Pose`.
-    pub const POSE: &str = concat!(
-        pose_def!(),
-        sep!("geometry_msgs/Point"),
-        point_def!(),
-        sep!("geometry_msgs/Quaternion"),
-        quaternion_def!()
-    );
+    pub const POSE: &str = concat!(pose_def!(), pose_deps!());
     /// `geometry_msgs/msg/PoseArray`.
     pub const POSE_ARRAY: &str = concat!(
         pose_array_def!(),
         header_deps!(),
         sep!("geometry_msgs/Pose"),
         pose_def!(),
-        sep!("geometry_msgs/Point"),
-        point_def!(),
-        sep!("geometry_msgs/Quaternion"),
-        quaternion_def!()
+        pose_deps!()
     );
 
     /// `(schema name, schema data)` for every schema above.

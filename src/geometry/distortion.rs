@@ -168,12 +168,34 @@ impl Distortion {
             return None;
         }
         let (x, y) = (p.x / p.z, p.y / p.z);
+        let Some(BrownConrady {
+            num,
+            den,
+            tangential: [p1, p2],
+        }) = self.brown_conrady()
+        else {
+            return Some((x, y)); // Distortion::None (Equidistant is handled above)
+        };
         let r2 = x * x + y * y;
-        let (radial, p1, p2) = match *self {
-            Distortion::None => return Some((x, y)),
-            Distortion::PlumbBob { k1, k2, p1, p2, k3 } => {
-                (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)), p1, p2)
-            }
+        let radial = match den {
+            None => radial_poly(num, r2).0,
+            Some(den) => radial_poly(num, r2).0 / radial_poly(den, r2).0,
+        };
+        let xy = x * y;
+        Some((
+            x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x),
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy,
+        ))
+    }
+
+    /// The plumb-bob and rational models as one; `None` for the other models.
+    fn brown_conrady(&self) -> Option<BrownConrady> {
+        match *self {
+            Distortion::PlumbBob { k1, k2, p1, p2, k3 } => Some(BrownConrady {
+                num: [k1, k2, k3],
+                den: None,
+                tangential: [p1, p2],
+            }),
             Distortion::RationalPolynomial {
                 k1,
                 k2,
@@ -183,19 +205,31 @@ impl Distortion {
                 k6,
                 p1,
                 p2,
-            } => (
-                (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))),
-                p1,
-                p2,
-            ),
-            Distortion::Equidistant { .. } => return None, // handled above
-        };
-        let xy = x * y;
-        Some((
-            x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x),
-            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy,
-        ))
+            } => Some(BrownConrady {
+                num: [k1, k2, k3],
+                den: Some([k4, k5, k6]),
+                tangential: [p1, p2],
+            }),
+            Distortion::None | Distortion::Equidistant { .. } => None,
+        }
     }
+}
+
+/// A Brown–Conrady model: the radial factor N(r²)/D(r²) with N, D the [`radial_poly`] of `num`,
+/// `den` (plumb bob: no denominator), then the tangential terms `[p1, p2]`.
+struct BrownConrady {
+    num: [f64; 3],
+    den: Option<[f64; 3]>,
+    tangential: [f64; 2],
+}
+
+/// `1 + s·(a + s·(b + s·c))` and its derivative d/ds: the radial polynomials of the Brown–Conrady
+/// models, in s = r².
+fn radial_poly([a, b, c]: [f64; 3], s: f64) -> (f64, f64) {
+    (
+        1.0 + s * (a + s * (b + s * c)),
+        a + s * (2.0 * b + 3.0 * s * c),
+    )
 }
 
 /// Undistorted radii r = tan(angle) searched for a fold (polynomial models) go up to this bound
@@ -228,39 +262,13 @@ fn first_non_positive(g: impl Fn(f64) -> f64, upper: f64) -> Option<f64> {
 /// The monotonic domain of a distortion model as the largest valid angle from the optical axis
 /// (radians, ≤ π/2).
 fn max_angle_of(d: &Distortion) -> f64 {
+    if let Some(BrownConrady { num, den, .. }) = d.brown_conrady() {
+        return match den {
+            None => radial_fold(&|s| radial_poly(num, s), &|_| (1.0, 0.0)),
+            Some(den) => radial_fold(&|s| radial_poly(num, s), &|s| radial_poly(den, s)),
+        };
+    }
     match *d {
-        Distortion::None => FRAC_PI_2,
-        Distortion::PlumbBob { k1, k2, k3, .. } => radial_fold(
-            &|s| {
-                (
-                    1.0 + s * (k1 + s * (k2 + s * k3)),
-                    k1 + s * (2.0 * k2 + 3.0 * s * k3),
-                )
-            },
-            &|_| (1.0, 0.0),
-        ),
-        Distortion::RationalPolynomial {
-            k1,
-            k2,
-            k3,
-            k4,
-            k5,
-            k6,
-            ..
-        } => radial_fold(
-            &|s| {
-                (
-                    1.0 + s * (k1 + s * (k2 + s * k3)),
-                    k1 + s * (2.0 * k2 + 3.0 * s * k3),
-                )
-            },
-            &|s| {
-                (
-                    1.0 + s * (k4 + s * (k5 + s * k6)),
-                    k4 + s * (2.0 * k5 + 3.0 * s * k6),
-                )
-            },
-        ),
         Distortion::Equidistant { k1, k2, k3, k4 } => {
             // dθ_d/dθ = 1 + 3k1θ² + 5k2θ⁴ + 7k3θ⁶ + 9k4θ⁸.
             let g = |t: f64| {
@@ -269,6 +277,8 @@ fn max_angle_of(d: &Distortion) -> f64 {
             };
             first_non_positive(g, FRAC_PI_2).unwrap_or(FRAC_PI_2)
         }
+        // Distortion::None; the Brown–Conrady models are handled above.
+        _ => FRAC_PI_2,
     }
 }
 
@@ -975,55 +985,43 @@ mod tests {
     #[test]
     fn from_camera_info_parses_ros_conventions() {
         let p = |m: &str, d: &[f64]| Distortion::from_ros(m, d);
+        // D = [k1, k2, p1, p2, k3 (, k4, k5, k6)], a missing k3 (.. k6) is 0.
+        let plumb_bob = |k3| Distortion::PlumbBob {
+            k1: 0.1,
+            k2: 0.2,
+            p1: 0.3,
+            p2: 0.4,
+            k3,
+        };
         assert_eq!(
             p("plumb_bob", &[0.1, 0.2, 0.3, 0.4, 0.5]).unwrap(),
-            Distortion::PlumbBob {
-                k1: 0.1,
-                k2: 0.2,
-                p1: 0.3,
-                p2: 0.4,
-                k3: 0.5
-            }
+            plumb_bob(0.5)
         );
         assert_eq!(
             p("plumb_bob", &[0.1, 0.2, 0.3, 0.4]).unwrap(),
-            Distortion::PlumbBob {
-                k1: 0.1,
-                k2: 0.2,
-                p1: 0.3,
-                p2: 0.4,
-                k3: 0.0
-            }
+            plumb_bob(0.0)
         );
         assert_eq!(p("plumb_bob", &[]).unwrap(), Distortion::None);
         assert_eq!(p("plumb_bob", &[0.0; 5]).unwrap(), Distortion::None);
         assert_eq!(p("", &[]).unwrap(), Distortion::None);
         let full = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0];
+        let rational = |k4, k5, k6| Distortion::RationalPolynomial {
+            k1: 1.0,
+            k2: 2.0,
+            p1: 3.0,
+            p2: 4.0,
+            k3: 5.0,
+            k4,
+            k5,
+            k6,
+        };
         assert_eq!(
             p("rational_polynomial", &full).unwrap(),
-            Distortion::RationalPolynomial {
-                k1: 1.0,
-                k2: 2.0,
-                p1: 3.0,
-                p2: 4.0,
-                k3: 5.0,
-                k4: 6.0,
-                k5: 7.0,
-                k6: 8.0
-            }
+            rational(6.0, 7.0, 8.0)
         );
         assert_eq!(
             p("rational_polynomial", &full[..5]).unwrap(),
-            Distortion::RationalPolynomial {
-                k1: 1.0,
-                k2: 2.0,
-                p1: 3.0,
-                p2: 4.0,
-                k3: 5.0,
-                k4: 0.0,
-                k5: 0.0,
-                k6: 0.0
-            }
+            rational(0.0, 0.0, 0.0)
         );
         assert_eq!(
             p("rational_polynomial", &[0.0; 8]).unwrap(),

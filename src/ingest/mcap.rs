@@ -823,26 +823,16 @@ pub fn label_recording(
     let demos_path = w.finish()?;
 
     // The label file; if it cannot be written, the demo file goes too (it is useless alone).
-    let labels = write_labels(&demos_path, &labels_path, &built, &views, s);
-    let Written {
-        output: labels_path,
-        previews,
-        removed_temporaries: removed,
-    } = match labels {
-        Ok(x) => x,
-        Err(e) => {
-            let _ = std::fs::remove_file(&demos_path);
-            return Err(e);
-        }
-    };
-    removed_temporaries.extend(removed);
+    let labels = write_labels(&demos_path, &labels_path, &built, &views, s).inspect_err(|_| {
+        let _ = std::fs::remove_file(&demos_path);
+    })?;
+    removed_temporaries.extend(labels.removed_temporaries);
     let frames_total = built.iter().map(|b| b.labels.frames).sum();
-    let labelled: Vec<&DemoLabels> = built.iter().map(|b| &b.labels).collect();
-    let valid_fraction = valid_fractions(labelled.iter().copied(), views.len());
+    let valid_fraction = valid_fractions(built.iter().map(|b| &b.labels), views.len());
     Ok(McapSummary {
         input: input.to_path_buf(),
         demos_file: demos_path,
-        labels_file: labels_path,
+        labels_file: labels.output,
         instruction,
         timeline_frames: timeline.len(),
         demos: built.len(),
@@ -850,7 +840,7 @@ pub fn label_recording(
         dropped,
         truncated,
         valid_fraction,
-        previews,
+        previews: labels.previews,
         removed_temporaries,
     })
 }

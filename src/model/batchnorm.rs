@@ -36,6 +36,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result,
 use rayon::prelude::*;
 
 use super::conv::dims4;
+use super::kernel_util::{cpu_fwd, Input};
 
 /// Whether [`batch_norm_train`] applies: a rank-4 `x` and the affine parameters all f32 on the
 /// CPU.
@@ -377,22 +378,9 @@ impl BnTrainF32 {
         }
         Ok(d)
     }
-}
 
-impl CustomOp3 for BnTrainF32 {
-    fn name(&self) -> &'static str {
-        "fram-batch-norm-train"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (_, c, h, w) = self.check(l1, op)?;
         let x = f32_slice(s1, l1, op)?;
@@ -409,6 +397,14 @@ impl CustomOp3 for BnTrainF32 {
         let y = super::bn_eval::affine_act(x, h * w, &scale, &shift, None, self.relu);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
+}
+
+impl CustomOp3 for BnTrainF32 {
+    fn name(&self) -> &'static str {
+        "fram-batch-norm-train"
+    }
+
+    cpu_fwd!(3);
 
     fn bwd(
         &self,
@@ -470,33 +466,7 @@ impl CustomOp3 for BnTrainAddRelu {
         "fram-batch-norm-train-add-relu"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let (_, c, h, w) = dims4(l1, op)?;
-        let x = f32_slice(s1, l1, op)?;
-        let gb = f32_slice(s2, l2, op)?;
-        let skip = f32_slice(s3, l3, op)?;
-        if gb.len() != 2 * c || self.mean.len() != c || skip.len() != x.len() {
-            bail!(
-                "{op}: {} affine values and statistics for {} channels, input {:?}, residual {:?}",
-                gb.len(),
-                self.mean.len(),
-                l1.dims(),
-                l3.dims()
-            );
-        }
-        let (scale, shift) = scale_shift(&gb[..c], &gb[c..], &self.mean, &self.inv_std);
-        let y = super::bn_eval::affine_act(x, h * w, &scale, &shift, Some(skip), true);
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
+    cpu_fwd!(3);
 
     fn bwd(
         &self,
@@ -539,6 +509,29 @@ impl CustomOp3 for BnTrainAddRelu {
     }
 }
 
+impl BnTrainAddRelu {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (_, c, h, w) = dims4(l1, op)?;
+        let x = f32_slice(s1, l1, op)?;
+        let gb = f32_slice(s2, l2, op)?;
+        let skip = f32_slice(s3, l3, op)?;
+        if gb.len() != 2 * c || self.mean.len() != c || skip.len() != x.len() {
+            bail!(
+                "{op}: {} affine values and statistics for {} channels, input {:?}, residual {:?}",
+                gb.len(),
+                self.mean.len(),
+                l1.dims(),
+                l3.dims()
+            );
+        }
+        let (scale, shift) = scale_shift(&gb[..c], &gb[c..], &self.mean, &self.inv_std);
+        let y = super::bn_eval::affine_act(x, h * w, &scale, &shift, Some(skip), true);
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+}
+
 /// The gradients `(x, dy, y) → [dx (B·C·H·W, when asked for), dγ (C), dβ (C)]`, flat, `y`
 /// the forward's output (read only after a ReLU, to mask `dy`). Not differentiable.
 #[derive(Debug, Clone)]
@@ -558,15 +551,12 @@ impl CustomOp3 for BnTrainBwd {
         "fram-batch-norm-train-bwd"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(3);
+}
+
+impl BnTrainBwd {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (b, c, h, w) = dims4(l1, op)?;
         if l2.dims() != l1.dims() || self.mean.len() != c || self.inv_std.len() != c {
@@ -644,7 +634,7 @@ mod tests {
     use candle_core::{Device, Var};
     use candle_nn::{VarBuilder, VarMap};
 
-    use crate::model::test_util::{randn, rel_err};
+    use crate::model::test_util::{dot, narrowed, randn, rel_err, values};
 
     /// A batch norm over `c` channels with the given γ, β and running statistics, and its
     /// variables (`weight`, `bias`, `running_mean`, `running_var`).
@@ -850,14 +840,7 @@ mod tests {
         for fused in [true, false] {
             let (bn, vars) = batch_norm(&init);
             let bv = Var::from_tensor(&big).unwrap();
-            let x = bv
-                .as_tensor()
-                .narrow(0, 1, 3)
-                .unwrap()
-                .narrow(1, 2, 5)
-                .unwrap()
-                .narrow(3, 1, 6)
-                .unwrap();
+            let x = narrowed(bv.as_tensor(), &[(0, 1, 3), (1, 2, 5), (3, 1, 6)]);
             assert!(!x.is_contiguous());
             let y = if fused {
                 bn.forward_t(&x, true).unwrap()
@@ -916,13 +899,7 @@ mod tests {
         let x = ((randn(&shape) * 2.0).unwrap() + 0.5).unwrap();
         let gamma = (randn(&[3]) + 1.0).unwrap();
         let beta = randn(&[3]);
-        let r: Vec<f64> = randn(&shape)
-            .to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let r = values(&randn(&shape));
         let rt = Tensor::from_vec(
             r.iter().map(|v| *v as f32).collect::<Vec<_>>(),
             &shape,
@@ -930,14 +907,10 @@ mod tests {
         )
         .unwrap();
         let loss = |ts: &[Tensor; 3]| -> f64 {
-            let y: Vec<f32> = batch_norm_train(&ts[0], &ts[1], &ts[2], 1e-5)
-                .unwrap()
-                .y
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            y.iter().zip(&r).map(|(a, b)| *a as f64 * b).sum()
+            dot(
+                &batch_norm_train(&ts[0], &ts[1], &ts[2], 1e-5).unwrap().y,
+                &r,
+            )
         };
         let vars = [&x, &gamma, &beta].map(|t| Var::from_tensor(t).unwrap());
         let y = batch_norm_train(

@@ -20,6 +20,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result,
 use rayon::prelude::*;
 
 use super::conv::f32_data as f32_slice;
+use super::kernel_util::{cpu_fwd, Input};
 
 /// Minimum elements of one rayon task of the element-wise passes.
 const MIN_TASK: usize = 1 << 15;
@@ -273,20 +274,7 @@ impl CustomOp2 for BcastBinary {
         }
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let runs = Runs::new(l1.dims(), l2.dims())?;
-        let x = f32_slice(s1, l1, op)?;
-        let b = f32_slice(s2, l2, op)?;
-        let y = binary(&runs, &x, &b, self.mul);
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
+    cpu_fwd!(2);
 
     fn bwd(
         &self,
@@ -311,6 +299,18 @@ impl CustomOp2 for BcastBinary {
             None
         };
         Ok((dx, db))
+    }
+}
+
+impl BcastBinary {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let runs = Runs::new(l1.dims(), l2.dims())?;
+        let x = f32_slice(s1, l1, op)?;
+        let b = f32_slice(s2, l2, op)?;
+        let y = binary(&runs, &x, &b, self.mul);
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 }
 
@@ -340,13 +340,12 @@ impl CustomOp2 for SumTo {
         "fram-mul-sum-to"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(2);
+}
+
+impl SumTo {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
         let op = CustomOp2::name(self);
         if l1.dims() != l2.dims() {
             bail!("{op}: {:?} and {:?} differ", l1.shape(), l2.shape());
@@ -399,6 +398,7 @@ impl CustomOp1 for Expand {
 mod tests {
     use super::*;
     use crate::model::test_util::{assert_close as close, grads_of, randn};
+    use candle_core::backprop::GradStore;
     use candle_core::{Device, Var};
 
     const SHAPES: &[(&[usize], &[usize])] = &[
@@ -422,14 +422,7 @@ mod tests {
                 let x = Var::from_tensor(&randn(xs)).unwrap();
                 let b = Var::from_tensor(&randn(bs)).unwrap();
                 let r = randn(xs);
-                let (ours, theirs) = if mul {
-                    (mul_(&x, &b), x.broadcast_mul(&b).unwrap())
-                } else {
-                    (add(&x, &b).unwrap(), x.broadcast_add(&b).unwrap())
-                };
-                close(&ours, &theirs, 1e-6);
-                let g1 = grads_of(ours, &r);
-                let g2 = grads_of(theirs, &r);
+                let (g1, g2) = binary_grads(&x, &b, &r, mul);
                 for v in [&x, &b] {
                     close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-5);
                 }
@@ -437,8 +430,16 @@ mod tests {
         }
     }
 
-    fn mul_(x: &Tensor, b: &Tensor) -> Tensor {
-        mul(x, b).unwrap()
+    /// `x ∘ b` by [`add`] / [`mul`] and by candle's broadcast op: the values compared, then the
+    /// gradients of `Σ (x ∘ b)·r` of each (ours first).
+    fn binary_grads(x: &Tensor, b: &Tensor, r: &Tensor, mul: bool) -> (GradStore, GradStore) {
+        let (ours, theirs) = if mul {
+            (super::mul(x, b).unwrap(), x.broadcast_mul(b).unwrap())
+        } else {
+            (add(x, b).unwrap(), x.broadcast_add(b).unwrap())
+        };
+        close(&ours, &theirs, 1e-6);
+        (grads_of(ours, r), grads_of(theirs, r))
     }
 
     #[test]
@@ -463,14 +464,7 @@ mod tests {
         let b = wide.narrow(2, 2, 7).unwrap();
         let r = randn(&[3, 5, 7]);
         for mul in [false, true] {
-            let (ours, theirs) = if mul {
-                (mul_(&x, &b), x.broadcast_mul(&b).unwrap())
-            } else {
-                (add(&x, &b).unwrap(), x.broadcast_add(&b).unwrap())
-            };
-            close(&ours, &theirs, 1e-6);
-            let g1 = grads_of(ours, &r);
-            let g2 = grads_of(theirs, &r);
+            let (g1, g2) = binary_grads(&x, &b, &r, mul);
             close(g1.get(&wide).unwrap(), g2.get(&wide).unwrap(), 1e-5);
         }
     }

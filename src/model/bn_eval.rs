@@ -9,11 +9,12 @@
 //! The backward (one pass for the per-channel sums, one for `dx`) masks `dy` by `y > 0` after a
 //! ReLU, torch's convention at 0: `dx = dy'·scale`, `dscale = Σ dy'·x`, `dshift = Σ dy'`,
 //! `dskip = dy'`. Gradients are returned detached. Other devices and dtypes keep candle's ops.
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::batchnorm::f32_slice;
 use super::conv::dims4;
+use super::kernel_util::{cpu_fwd, Input};
 
 /// Minimum elements of one rayon task.
 const MIN_TASK: usize = 1 << 14;
@@ -138,33 +139,7 @@ impl CustomOp3 for ScaleShiftAct {
         "fram-batch-norm-eval"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let (_, c, h, w) = dims4(l1, op)?;
-        let (x, ss) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?);
-        let skip = if self.skip {
-            Some(f32_slice(s3, l3, op)?)
-        } else {
-            None
-        };
-        if ss.len() != 2 * c || skip.is_some_and(|s| s.len() != x.len()) {
-            bail!(
-                "{op}: {} coefficients for {c} channels, input {:?}",
-                ss.len(),
-                l1.dims()
-            );
-        }
-        let y = affine_act(x, h * w, &ss[..c], &ss[c..], skip, self.relu);
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
+    cpu_fwd!(3);
 
     fn bwd(
         &self,
@@ -200,6 +175,29 @@ impl CustomOp3 for ScaleShiftAct {
             None
         };
         Ok((dx, dss, need_skip.then_some(dyp)))
+    }
+}
+
+impl ScaleShiftAct {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (_, c, h, w) = dims4(l1, op)?;
+        let (x, ss) = (f32_slice(s1, l1, op)?, f32_slice(s2, l2, op)?);
+        let skip = if self.skip {
+            Some(f32_slice(s3, l3, op)?)
+        } else {
+            None
+        };
+        if ss.len() != 2 * c || skip.is_some_and(|s| s.len() != x.len()) {
+            bail!(
+                "{op}: {} coefficients for {c} channels, input {:?}",
+                ss.len(),
+                l1.dims()
+            );
+        }
+        let y = affine_act(x, h * w, &ss[..c], &ss[c..], skip, self.relu);
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 }
 

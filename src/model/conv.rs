@@ -37,6 +37,8 @@ use candle_nn::Conv2dConfig;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::kernel_util::{cpu_fwd, Input};
+
 /// Bias-free 2-D convolution of `x` `(B, C, H, W)` with `w` `(O, C, kh, kw)`, `stride` and zero
 /// `padding` on each side (dilation 1, groups 1); output `(B, O, Ho, Wo)`,
 /// `Ho = (H + 2·padding − kh) / stride + 1`.
@@ -633,20 +635,7 @@ impl CustomOp2 for Conv2dF32 {
         "fram-conv2d"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let g = Geom::new(dims4(l1, op)?, dims4(l2, op)?, self.stride, self.padding)?;
-        let x = f32_data(s1, l1, op)?;
-        let w = f32_data(s2, l2, op)?;
-        let y = forward(&g, &x, &w)?;
-        Ok((CpuStorage::F32(y), Shape::from((g.b, g.o, g.ho, g.wo))))
-    }
+    cpu_fwd!(2);
 
     fn bwd(
         &self,
@@ -688,6 +677,18 @@ impl CustomOp2 for Conv2dF32 {
     }
 }
 
+impl Conv2dF32 {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let g = Geom::new(dims4(l1, op)?, dims4(l2, op)?, self.stride, self.padding)?;
+        let x = f32_data(s1, l1, op)?;
+        let w = f32_data(s2, l2, op)?;
+        let y = forward(&g, &x, &w)?;
+        Ok((CpuStorage::F32(y), Shape::from((g.b, g.o, g.ho, g.wo))))
+    }
+}
+
 /// Input gradient `(dy, w) → dx` of the convolution (CPU f32): `col2im(Wᵀ · dy_b)` per image.
 /// Not differentiable.
 #[derive(Debug, Clone, Copy)]
@@ -705,13 +706,12 @@ impl CustomOp2 for Conv2dBwdInput {
         "fram-conv2d-bwd-input"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(2);
+}
+
+impl Conv2dBwdInput {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (b, o, ho, wo) = dims4(l1, op)?;
         let wdims = dims4(l2, op)?;
@@ -822,13 +822,12 @@ impl CustomOp2 for Conv2dBwdWeight {
         "fram-conv2d-bwd-weight"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(2);
+}
+
+impl Conv2dBwdWeight {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let xdims = dims4(l1, op)?;
         let (b, o, ho, wo) = dims4(l2, op)?;
@@ -933,16 +932,7 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    use crate::model::test_util::{randn, rel_err};
-
-    fn values(t: &Tensor) -> Vec<f64> {
-        t.to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    }
+    use crate::model::test_util::{dot, grads_of_sq, narrowed, randn, rel_err, values};
 
     /// Direct-loop (f64) gradients of `Σ conv2d(x, w) · r` with respect to `x` and `w`.
     fn naive_grads(x: &Tensor, w: &Tensor, r: &Tensor, s: usize, p: usize) -> (Tensor, Tensor) {
@@ -1091,13 +1081,7 @@ mod tests {
 
         // A narrowed input (offset and gaps), forward only against candle.
         let big = randn(&[4, 9, 15, 14]);
-        let x = big
-            .narrow(0, 1, 3)
-            .unwrap()
-            .narrow(1, 2, 5)
-            .unwrap()
-            .narrow(3, 1, 11)
-            .unwrap();
+        let x = narrowed(&big, &[(0, 1, 3), (1, 2, 5), (3, 1, 11)]);
         assert!(!x.is_contiguous());
         for (w, s, p) in [(&w, 2, 1), (&w1, 1, 0)] {
             let ours = conv2d(&x, w, s, p).unwrap();
@@ -1108,20 +1092,13 @@ mod tests {
         let bv = Var::from_tensor(&big).unwrap();
         let wv = Var::from_tensor(&w).unwrap();
         let grads = |ours: bool| {
-            let x = bv
-                .as_tensor()
-                .narrow(0, 1, 3)
-                .unwrap()
-                .narrow(1, 2, 5)
-                .unwrap()
-                .narrow(3, 1, 11)
-                .unwrap();
+            let x = narrowed(bv.as_tensor(), &[(0, 1, 3), (1, 2, 5), (3, 1, 11)]);
             let y = if ours {
                 conv2d(&x, wv.as_tensor(), 2, 1).unwrap()
             } else {
                 x.conv2d(wv.as_tensor(), 1, 2, 1, 1).unwrap()
             };
-            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let g = grads_of_sq(&y);
             (
                 g.get(bv.as_tensor()).unwrap().clone(),
                 g.get(wv.as_tensor()).unwrap().clone(),
@@ -1144,23 +1121,9 @@ mod tests {
         // rounding; the loss is accumulated in f64.
         let x = randn(&[2, 3, 5, 4]);
         let w = randn(&[2, 3, 3, 3]);
-        let r: Vec<f64> = randn(&[2, 2, 3, 2])
-            .to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let r = values(&randn(&[2, 2, 3, 2]));
         let (s, p) = (2, 1);
-        let loss = |x: &Tensor, w: &Tensor| -> f64 {
-            let y: Vec<f32> = conv2d(x, w, s, p)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            y.iter().zip(&r).map(|(a, b)| *a as f64 * b).sum()
-        };
+        let loss = |x: &Tensor, w: &Tensor| -> f64 { dot(&conv2d(x, w, s, p).unwrap(), &r) };
         let xv = Var::from_tensor(&x).unwrap();
         let wv = Var::from_tensor(&w).unwrap();
         let rt = Tensor::from_vec(
@@ -1209,24 +1172,10 @@ mod tests {
         // The stem: plain images, a trainable kernel.
         let x = randn(&[3, 3, 13, 11]);
         let wv = Var::from_tensor(&randn(&[4, 3, 7, 7])).unwrap();
-        let g = conv2d(&x, wv.as_tensor(), 2, 3)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g = grads_of_sq(&conv2d(&x, wv.as_tensor(), 2, 3).unwrap());
         assert!(g.get(&x).is_none());
         let xv = Var::from_tensor(&x).unwrap();
-        let g2 = conv2d(xv.as_tensor(), wv.as_tensor(), 2, 3)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g2 = grads_of_sq(&conv2d(xv.as_tensor(), wv.as_tensor(), 2, 3).unwrap());
         assert!(g2.get(xv.as_tensor()).is_some());
         let e = rel_err(
             g.get(wv.as_tensor()).unwrap(),

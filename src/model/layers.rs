@@ -228,8 +228,24 @@ pub struct MultiHeadAttention {
     k_proj: Linear,
     v_proj: Linear,
     out_proj: Linear,
-    heads: usize,
-    head_dim: usize,
+    heads: Heads,
+}
+
+/// The head layout of a multi-head attention: `count` heads of `dim` values (shared with
+/// [`super::siglip_text`]'s attention).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Heads {
+    pub(crate) count: usize,
+    pub(crate) dim: usize,
+}
+
+impl Heads {
+    /// `t` `(B, L, count·dim)` as `(B, count, L, dim)`, contiguous.
+    pub(crate) fn split(&self, t: Tensor, b: usize, l: usize) -> Result<Tensor> {
+        t.reshape((b, l, self.count, self.dim))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
 }
 
 impl MultiHeadAttention {
@@ -243,8 +259,10 @@ impl MultiHeadAttention {
             k_proj: linear_no_bias(kv_dim, dim, vb.pp("k_proj"))?,
             v_proj: linear(kv_dim, dim, vb.pp("v_proj"))?,
             out_proj: linear(dim, dim, vb.pp("out_proj"))?,
-            heads,
-            head_dim: dim / heads,
+            heads: Heads {
+                count: heads,
+                dim: dim / heads,
+            },
         })
     }
 
@@ -262,15 +280,9 @@ impl MultiHeadAttention {
     /// [`MultiHeadAttention::forward_kv`] takes, to reuse across queries on the same memory.
     pub fn key_values(&self, kv: &Tensor) -> Result<(Tensor, Tensor)> {
         let (b, lk, _) = kv.dims3()?;
-        let kh = self.split(self.k_proj.forward(kv)?, b, lk)?;
-        let vh = self.split(self.v_proj.forward(kv)?, b, lk)?;
+        let kh = self.heads.split(self.k_proj.forward(kv)?, b, lk)?;
+        let vh = self.heads.split(self.v_proj.forward(kv)?, b, lk)?;
         Ok((kh, vh))
-    }
-
-    fn split(&self, t: Tensor, b: usize, l: usize) -> Result<Tensor> {
-        t.reshape((b, l, self.heads, self.head_dim))?
-            .transpose(1, 2)?
-            .contiguous()
     }
 
     /// [`MultiHeadAttention::forward`] with the keys and values already projected by
@@ -287,9 +299,9 @@ impl MultiHeadAttention {
         if bk != b {
             bail!("MultiHeadAttention: batch mismatch q {b} vs kv {bk}");
         }
-        let (h, hd) = (self.heads, self.head_dim);
+        let (h, hd) = (self.heads.count, self.heads.dim);
         let scale = 1.0 / (hd as f64).sqrt();
-        let qh = (self.split(self.q_proj.forward(q)?, b, lq)? * scale)?; // (B, H, Lq, hd)
+        let qh = (self.heads.split(self.q_proj.forward(q)?, b, lq)? * scale)?; // (B, H, Lq, hd)
         let mut scores = qh.matmul(&kh.t()?)?; // (B, H, Lq, Lk)
         if let Some(mask) = key_mask {
             let (mb, ml) = mask.dims2()?;
@@ -439,26 +451,11 @@ pub fn timestep_embedding(tau: &Tensor, dim: usize, device: &Device) -> Result<T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::max_abs;
+    use crate::model::test_util::{max_abs, max_abs_diff};
     use candle_nn::VarMap;
 
     fn lcg_vec(seed: u64, n: usize, lo: f64, hi: f64) -> Vec<f64> {
         crate::util::rng::SplitMix64::new(seed).uniforms(n, lo, hi)
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_dtype(DType::F64)
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap()
     }
 
     fn set_var(vm: &VarMap, name: &str, t: &Tensor) {

@@ -11,6 +11,7 @@ pub mod fram;
 pub mod heap;
 pub mod hub;
 pub mod init;
+mod kernel_util;
 pub mod layers;
 pub mod loss;
 pub mod normalize;

@@ -23,6 +23,7 @@ use rayon::prelude::*;
 
 use super::batchnorm::{f32_slice as slice, masked};
 use super::conv::dims4;
+use super::kernel_util::{cpu_fwd, Input};
 
 /// Elements per rayon task of the element-wise ops.
 const CHUNK: usize = 1 << 14;
@@ -80,13 +81,12 @@ impl CustomOp2 for ReluBwd {
         "fram-relu-bwd"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(2);
+}
+
+impl ReluBwd {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (y, dy) = (slice(s1, l1, op)?, slice(s2, l2, op)?);
         if y.len() != dy.len() {
@@ -251,16 +251,12 @@ impl CustomOp3 for MaxPoolBwd {
         "fram-max-pool-bwd"
     }
 
+    cpu_fwd!(3);
+}
+
+impl MaxPoolBwd {
     /// `(x, y, dy) → dx`: the input, the pooled output (the maxima to look for) and its gradient.
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let (b, c, h, w) = dims4(l1, op)?;
         let (ho, wo) = (self.0.out(h)?, self.0.out(w)?);

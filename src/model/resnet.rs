@@ -561,6 +561,7 @@ pub fn is_bn_buffer(name: &str) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_util::max_abs_diff;
     use candle_core::Device;
     use candle_nn::VarMap;
 
@@ -578,21 +579,6 @@ mod tests {
     fn randn(shape: &[usize], dtype: DType) -> Tensor {
         crate::model::test_util::randn(shape)
             .to_dtype(dtype)
-            .unwrap()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_dtype(DType::F64)
-            .unwrap()
-            .to_scalar::<f64>()
             .unwrap()
     }
 
@@ -794,22 +780,16 @@ mod tests {
         let bn = BatchNorm2d::new(3, vb).unwrap();
         let x = randn(&[5, 3, 4, 6], DType::F32).affine(3.0, 2.0).unwrap();
         let y = bn.forward_t(&x, true).unwrap();
-        let m: Vec<f32> = y
-            .mean_keepdim((0, 2, 3))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let v: Vec<f32> = y
-            .sqr()
-            .unwrap()
-            .mean_keepdim((0, 2, 3))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let channel_means = |t: &Tensor| -> Vec<f32> {
+            t.mean_keepdim((0, 2, 3))
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let m = channel_means(&y);
+        let v = channel_means(&y.sqr().unwrap());
         for c in 0..3 {
             assert!(m[c].abs() < 1e-5, "mean {}", m[c]);
             assert!((v[c] - 1.0).abs() < 1e-3, "var {}", v[c]);

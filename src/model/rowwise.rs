@@ -16,10 +16,13 @@
 //! Rows are processed in parallel on the rayon threads; the row statistics are accumulated in
 //! f64. Gradients are returned detached. Other devices and dtypes keep the composed ops of
 //! [`super::layers`].
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 use super::conv::f32_data;
+use super::kernel_util::{cpu_fwd, Input};
 
 /// Minimum elements of one rayon task.
 const MIN_TASK: usize = 1 << 14;
@@ -85,37 +88,7 @@ impl CustomOp3 for LayerNormOp {
         "fram-layer-norm"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let x = f32_data(s1, l1, op)?;
-        let w = f32_data(s2, l2, op)?;
-        let b = f32_data(s3, l3, op)?;
-        let d = w.len();
-        if d == 0 || b.len() != d || x.len() % d != 0 {
-            bail!("{op}: input {:?} with parameters of {d}", l1.shape());
-        }
-        let mut y = vec![0f32; x.len()];
-        let rows = rows_per_task(d);
-        y.par_chunks_mut(rows * d)
-            .zip(x.par_chunks(rows * d))
-            .for_each(|(yc, xc)| {
-                for (yr, xr) in yc.chunks_exact_mut(d).zip(xc.chunks_exact(d)) {
-                    let (mean, r) = stats(xr, self.eps);
-                    for (((y, &x), &w), &b) in yr.iter_mut().zip(xr).zip(w.iter()).zip(b.iter()) {
-                        *y = (x - mean) * r * w + b;
-                    }
-                }
-            });
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
+    cpu_fwd!(3);
 
     fn bwd(
         &self,
@@ -141,6 +114,33 @@ impl CustomOp3 for LayerNormOp {
     }
 }
 
+impl LayerNormOp {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let x = f32_data(s1, l1, op)?;
+        let w = f32_data(s2, l2, op)?;
+        let b = f32_data(s3, l3, op)?;
+        let d = w.len();
+        if d == 0 || b.len() != d || x.len() % d != 0 {
+            bail!("{op}: input {:?} with parameters of {d}", l1.shape());
+        }
+        let mut y = vec![0f32; x.len()];
+        let rows = rows_per_task(d);
+        y.par_chunks_mut(rows * d)
+            .zip(x.par_chunks(rows * d))
+            .for_each(|(yc, xc)| {
+                for (yr, xr) in yc.chunks_exact_mut(d).zip(xc.chunks_exact(d)) {
+                    let (mean, r) = stats(xr, self.eps);
+                    for (((y, &x), &w), &b) in yr.iter_mut().zip(xr).zip(w.iter()).zip(b.iter()) {
+                        *y = (x - mean) * r * w + b;
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+}
+
 /// `(dy, x, w) → [dx | dw | db]` flattened into one vector.
 #[derive(Debug, Clone, Copy)]
 struct LayerNormBwd {
@@ -152,15 +152,12 @@ impl CustomOp3 for LayerNormBwd {
         "fram-layer-norm-bwd"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(3);
+}
+
+impl LayerNormBwd {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2), (s3, l3)]: [Input; 3]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let dy = f32_data(s1, l1, op)?;
         let x = f32_data(s2, l2, op)?;
@@ -257,18 +254,17 @@ impl CustomOp1 for SoftmaxOp {
 #[derive(Debug, Clone, Copy)]
 struct SoftmaxBwd;
 
-impl candle_core::CustomOp2 for SoftmaxBwd {
+impl CustomOp2 for SoftmaxBwd {
     fn name(&self) -> &'static str {
         "fram-softmax-bwd"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    cpu_fwd!(2);
+}
+
+impl SoftmaxBwd {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         let dy = f32_data(s1, l1, op)?;
         let y = f32_data(s2, l2, op)?;

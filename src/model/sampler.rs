@@ -187,7 +187,7 @@ pub fn neighbourhood_mean(features: &Tensor, points: &Tensor, radius: usize) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::max_abs;
+    use crate::model::test_util::{abs_sum, grads_of_sq, max_abs};
     use candle_core::{Device, Var};
 
     /// The 1×1×3×4 test map (non-linear, so a wrong corner pairing changes the value).
@@ -415,36 +415,14 @@ mod tests {
         // And it is not just the centre sample.
         let centre = bilinear_sample(&f, &p).unwrap();
         let got = neighbourhood_mean(&f, &p, 1).unwrap();
-        let d = (got - centre)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = abs_sum(&(got - centre).unwrap());
         assert!(d > 1e-3);
         // Gradients reach both inputs.
         let fv = Var::from_tensor(&f).unwrap();
         let pv = Var::from_tensor(&p).unwrap();
-        let g = neighbourhood_mean(fv.as_tensor(), pv.as_tensor(), 1)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g = grads_of_sq(&neighbourhood_mean(fv.as_tensor(), pv.as_tensor(), 1).unwrap());
         for t in [fv.as_tensor(), pv.as_tensor()] {
-            let s = g
-                .get(t)
-                .expect("missing gradient")
-                .abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let s = abs_sum(g.get(t).expect("missing gradient"));
             assert!(s > 1e-3 && s.is_finite());
         }
     }

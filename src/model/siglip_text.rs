@@ -37,6 +37,8 @@ use candle_core::{bail, DType, Device, IndexOp, Module, Result, Tensor};
 use candle_nn::{embedding, layer_norm, linear, Embedding, LayerNorm, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use super::layers::Heads;
+
 /// SigLIP text tower sizes; field names and defaults are HF `SiglipTextConfig`'s, so the
 /// `text_config` block of an HF `config.json` deserialises into it (absent fields take HF's
 /// defaults, i.e. the base model; other HF fields are ignored). The activation is always
@@ -196,8 +198,7 @@ struct Attention {
     k_proj: Linear,
     v_proj: Linear,
     out_proj: Linear,
-    heads: usize,
-    head_dim: usize,
+    heads: Heads,
     scale: f64,
 }
 
@@ -210,19 +211,17 @@ impl Attention {
             k_proj: linear(h, h, vb.pp("k_proj"))?,
             v_proj: linear(h, h, vb.pp("v_proj"))?,
             out_proj: linear(h, h, vb.pp("out_proj"))?,
-            heads: cfg.num_attention_heads,
-            head_dim,
+            heads: Heads {
+                count: cfg.num_attention_heads,
+                dim: head_dim,
+            },
             scale: (head_dim as f64).powf(-0.5),
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, l, _) = x.dims3()?;
-        let split = |t: Tensor| -> Result<Tensor> {
-            t.reshape((b, l, self.heads, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()
-        };
+        let split = |t: Tensor| self.heads.split(t, b, l);
         let q = split(self.q_proj.forward(x)?)?;
         let k = split(self.k_proj.forward(x)?)?;
         let v = split(self.v_proj.forward(x)?)?;
@@ -542,6 +541,7 @@ impl TextEncoder {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::model::test_util::values as v;
     use candle_nn::VarMap;
 
     pub(crate) fn tiny() -> SiglipTextConfig {
@@ -572,15 +572,6 @@ pub(crate) mod tests {
             }
         }
         (m, vm)
-    }
-
-    fn v(t: &Tensor) -> Vec<f64> {
-        t.to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
     }
 
     /// Plain-Rust reference of HF SiglipTextTransformer (f64 loops), independent of candle ops.

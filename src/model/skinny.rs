@@ -13,10 +13,11 @@
 //! Backward (`dx = dy W`, `dW = dyᵀ x`, summed over every leading dimension) uses candle's own
 //! matrix products, as its `matmul` backward does. The sums run in another order than gemm's,
 //! so values agree with candle's product to f32 rounding, not bit for bit.
-use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 use super::batchnorm::f32_slice;
+use super::kernel_util::{cpu_fwd, Input};
 
 /// Rows of `x` (the product of its leading dimensions) up to which [`applies`] holds.
 pub const MAX_ROWS: usize = 32;
@@ -77,27 +78,7 @@ impl CustomOp2 for SkinnyMatmul {
         "skinny-matmul"
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let name = self.name();
-        let (x, w) = (f32_slice(s1, l1, name)?, f32_slice(s2, l2, name)?);
-        let Some((&k, lead)) = l1.dims().split_last() else {
-            bail!("{name}: x is a scalar");
-        };
-        let (n, kw) = l2.shape().dims2()?;
-        if kw != k {
-            bail!("{name}: x has {k} columns, w {kw}");
-        }
-        let m: usize = lead.iter().product();
-        let mut dims = lead.to_vec();
-        dims.push(n);
-        Ok((CpuStorage::F32(product(x, w, m, n, k)), Shape::from(dims)))
-    }
+    cpu_fwd!(2);
 
     fn bwd(
         &self,
@@ -111,6 +92,25 @@ impl CustomOp2 for SkinnyMatmul {
         let dx = dy.matmul(w)?.reshape(x.shape())?;
         let dw = dy.t()?.matmul(&x.reshape(((), k))?)?;
         Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl SkinnyMatmul {
+    /// The CPU kernel behind `cpu_fwd` (see [`cpu_fwd!`]).
+    fn fwd(&self, [(s1, l1), (s2, l2)]: [Input; 2]) -> Result<(CpuStorage, Shape)> {
+        let name = self.name();
+        let (x, w) = (f32_slice(s1, l1, name)?, f32_slice(s2, l2, name)?);
+        let Some((&k, lead)) = l1.dims().split_last() else {
+            bail!("{name}: x is a scalar");
+        };
+        let (n, kw) = l2.shape().dims2()?;
+        if kw != k {
+            bail!("{name}: x has {k} columns, w {kw}");
+        }
+        let m: usize = lead.iter().product();
+        let mut dims = lead.to_vec();
+        dims.push(n);
+        Ok((CpuStorage::F32(product(x, w, m, n, k)), Shape::from(dims)))
     }
 }
 

@@ -1,6 +1,6 @@
 //! Helpers shared by the model's unit tests (custom kernels against candle's own ops).
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 thread_local! {
     /// Calls of [`randn`] so far on this thread (libtest runs each test on its own thread).
@@ -67,4 +67,57 @@ pub fn assert_close(a: &Tensor, b: &Tensor, tol: f32) {
             "element {i}: {x} vs {y}"
         );
     }
+}
+
+/// The values of `t` (any float dtype) as f64, flattened.
+pub fn values(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// `Σ t·r` in f64 over the values of `t` (row-major), in order.
+pub fn dot(t: &Tensor, r: &[f64]) -> f64 {
+    values(t).iter().zip(r).map(|(a, b)| a * b).sum()
+}
+
+/// max |a − b| (any float dtype, the difference taken in it) as f64.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
+}
+
+/// Σ |t| of an f32 tensor.
+pub fn abs_sum(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The gradients of `Σ y²`.
+pub fn grads_of_sq(y: &Tensor) -> GradStore {
+    y.sqr().unwrap().sum_all().unwrap().backward().unwrap()
+}
+
+/// `t` narrowed by each `(dim, start, len)` in turn: a view with an offset and gaps.
+pub fn narrowed(t: &Tensor, ranges: &[(usize, usize, usize)]) -> Tensor {
+    ranges.iter().fold(t.clone(), |t, &(dim, start, len)| {
+        t.narrow(dim, start, len).unwrap()
+    })
 }

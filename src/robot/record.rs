@@ -38,7 +38,9 @@ use image::RgbImage;
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::data::cdr::{self, CdrError, Value};
-use crate::data::mcap_writer::{ChunkCompression, McapWriteError, McapWriter, WriterOptions};
+use crate::data::mcap_writer::{
+    identity_pose, ChunkCompression, McapWriteError, McapWriter, WriterOptions,
+};
 use crate::data::recording_layout::{Arm, GripperSpec, GripperType};
 use crate::data::ros_msg::{schemas, MsgRegistry};
 use crate::geometry::ur5e::UR_JOINTS;
@@ -621,30 +623,7 @@ impl SessionRecorder {
         let a = self.arm(arm)?;
         let c = &a.trajectory;
         let mut v = self.message(c, stamp_ns)?;
-        let poses = points
-            .iter()
-            .map(|p| {
-                Value::structure([
-                    (
-                        "position",
-                        Value::structure([
-                            ("x", Value::F64(p[0])),
-                            ("y", Value::F64(p[1])),
-                            ("z", Value::F64(p[2])),
-                        ]),
-                    ),
-                    (
-                        "orientation",
-                        Value::structure([
-                            ("x", Value::F64(0.0)),
-                            ("y", Value::F64(0.0)),
-                            ("z", Value::F64(0.0)),
-                            ("w", Value::F64(1.0)),
-                        ]),
-                    ),
-                ])
-            })
-            .collect();
+        let poses = points.iter().map(|p| identity_pose(*p)).collect();
         self.set(c, &mut v, "header.frame_id", a.base_frame.as_str().into())?;
         self.set(c, &mut v, "poses", Value::List(poses))?;
         self.write(c, stamp_ns, &v)

@@ -692,6 +692,24 @@ impl Packet {
             Self::Data { .. } => "data package",
         }
     }
+
+    /// The version a controller-version reply carries (`None` for any other packet).
+    pub fn controller_version(&self) -> Option<ControllerVersion> {
+        match *self {
+            Self::ControllerVersion {
+                major,
+                minor,
+                bugfix,
+                build,
+            } => Some(ControllerVersion {
+                major,
+                minor,
+                bugfix,
+                build,
+            }),
+            _ => None,
+        }
+    }
 }
 
 /// Recipe id → types, for decoding data packages of one direction.
@@ -1179,18 +1197,23 @@ mod tests {
         );
     }
 
+    /// The controller-version reply of 5.11.1.108.
+    fn version_5_11_1_108() -> Packet {
+        Packet::ControllerVersion {
+            major: 5,
+            minor: 11,
+            bugfix: 1,
+            build: 108,
+        }
+    }
+
     #[test]
     fn controller_version() {
         use Direction::*;
         check(Packet::GetControllerVersion, ToController, &hex("00 03 76"));
         // 5.11.1.108: 108 = 0x6c.
         check(
-            Packet::ControllerVersion {
-                major: 5,
-                minor: 11,
-                bugfix: 1,
-                build: 108,
-            },
+            version_5_11_1_108(),
             FromController,
             &hex("00 13 76 00 00 00 05 00 00 00 0b 00 00 00 01 00 00 00 6c"),
         );
@@ -1694,15 +1717,7 @@ mod tests {
             (Packet::RequestProtocolVersion(2), ToController),
             (Packet::ProtocolVersionReply(true), FromController),
             (Packet::GetControllerVersion, ToController),
-            (
-                Packet::ControllerVersion {
-                    major: 5,
-                    minor: 11,
-                    bugfix: 1,
-                    build: 108,
-                },
-                FromController,
-            ),
+            (version_5_11_1_108(), FromController),
             (text("hello", "RTDE", TextLevel::Info), FromController),
             (text("é", "", TextLevel::Exception), ToController),
             (

@@ -260,6 +260,22 @@ impl Tx {
     }
 }
 
+/// `send_text`, the same on [`RtdeClient`] and its writing half [`RtdeWriter`]: both write
+/// through their `tx: Tx`.
+macro_rules! send_text_method {
+    () => {
+        /// Sends a text message to the controller (message and source at most 255 bytes each).
+        pub fn send_text(
+            &mut self,
+            message: &str,
+            source: &str,
+            level: TextLevel,
+        ) -> Result<(), RtdeError> {
+            self.tx.send_text(message, source, level)
+        }
+    };
+}
+
 /// A connection to one controller's RTDE interface.
 #[derive(Debug)]
 pub struct RtdeClient {
@@ -338,24 +354,12 @@ impl RtdeClient {
             "reading the controller version",
             left(),
         )?;
-        match reply {
-            Packet::ControllerVersion {
-                major,
-                minor,
-                bugfix,
-                build,
-            } => {
-                client.version = ControllerVersion {
-                    major,
-                    minor,
-                    bugfix,
-                    build,
-                }
-            }
-            other => {
+        match reply.controller_version() {
+            Some(version) => client.version = version,
+            None => {
                 return Err(RtdeError::Unexpected {
                     what: "reading the controller version",
-                    got: other.kind(),
+                    got: reply.kind(),
                 })
             }
         }
@@ -537,15 +541,7 @@ impl RtdeClient {
         self.tx.send_inputs(recipe, values)
     }
 
-    /// Sends a text message to the controller (message and source at most 255 bytes each).
-    pub fn send_text(
-        &mut self,
-        message: &str,
-        source: &str,
-        level: TextLevel,
-    ) -> Result<(), RtdeError> {
-        self.tx.send_text(message, source, level)
-    }
+    send_text_method!();
 
     /// The next output data package or text message, waiting at most `timeout`.
     pub fn recv(&mut self, timeout: Duration) -> Result<Received, RtdeError> {
@@ -654,14 +650,7 @@ impl RtdeWriter {
         self.tx.send_inputs(recipe, values)
     }
 
-    pub fn send_text(
-        &mut self,
-        message: &str,
-        source: &str,
-        level: TextLevel,
-    ) -> Result<(), RtdeError> {
-        self.tx.send_text(message, source, level)
-    }
+    send_text_method!();
 
     pub fn input_recipes(&self) -> &[InputRecipe] {
         &self.input_recipes

@@ -20,8 +20,9 @@ use crate::robot::rtde_server::{Faults, RtdeBackend, RtdeServer, ServerHandle};
 use crate::robot::session::Endpoints;
 use crate::robot::sim_io::{output_value, register, IoState};
 
+/// Why the UR controller simulator (`fram-deploy --robot sim`, `sim-controller`) cannot start.
 #[derive(Debug, thiserror::Error)]
-pub enum SimError {
+pub enum ControllerSimError {
     #[error("{what}: {source}")]
     Io {
         what: String,
@@ -118,9 +119,9 @@ pub struct SimController {
 }
 
 impl SimController {
-    pub fn spawn(cfg: &SimControllerConfig) -> Result<Self, SimError> {
-        let arm =
-            ArmSim::new(cfg.initial_q, cfg.arm).map_err(|e| SimError::Start(e.to_string()))?;
+    pub fn spawn(cfg: &SimControllerConfig) -> Result<Self, ControllerSimError> {
+        let arm = ArmSim::new(cfg.initial_q, cfg.arm)
+            .map_err(|e| ControllerSimError::Start(e.to_string()))?;
         let arm = Arc::new(Mutex::new(arm));
         let stop = Arc::new(AtomicBool::new(false));
         let io = Arc::new(Mutex::new(IoState::default()));
@@ -132,10 +133,10 @@ impl SimController {
             }),
             cfg.max_frequency,
         )
-        .map_err(|e| SimError::Start(format!("RTDE server: {e}")))?;
+        .map_err(|e| ControllerSimError::Start(format!("RTDE server: {e}")))?;
         let dashboard =
             DashboardServer::spawn(SocketAddr::new(cfg.bind, cfg.dashboard_port), arm.clone())
-                .map_err(|source| SimError::Io {
+                .map_err(|source| ControllerSimError::Io {
                     what: format!(
                         "binding the Dashboard Server on {}:{}",
                         cfg.bind, cfg.dashboard_port
@@ -143,10 +144,10 @@ impl SimController {
                     source,
                 })?;
         let gripper = RobotiqSim::spawn(SocketAddr::new(cfg.bind, cfg.gripper_port))
-            .map_err(|e| SimError::Start(format!("Robotiq socket: {e}")))?;
+            .map_err(|e| ControllerSimError::Start(format!("Robotiq socket: {e}")))?;
         let script =
             TcpListener::bind(SocketAddr::new(cfg.bind, cfg.script_port)).map_err(|source| {
-                SimError::Io {
+                ControllerSimError::Io {
                     what: format!(
                         "binding the secondary interface on {}:{}",
                         cfg.bind, cfg.script_port
@@ -154,13 +155,15 @@ impl SimController {
                     source,
                 }
             })?;
-        let script_addr = script.local_addr().map_err(|source| SimError::Io {
-            what: "secondary interface address".into(),
-            source,
-        })?;
+        let script_addr = script
+            .local_addr()
+            .map_err(|source| ControllerSimError::Io {
+                what: "secondary interface address".into(),
+                source,
+            })?;
         script
             .set_nonblocking(true)
-            .map_err(|source| SimError::Io {
+            .map_err(|source| ControllerSimError::Io {
                 what: "secondary interface".into(),
                 source,
             })?;

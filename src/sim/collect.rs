@@ -27,7 +27,7 @@ use serde_json::{json, Value};
 
 use super::protocol::{ElemType, Kind, Message};
 use super::replay::{replayed_record, ReplayError};
-use super::worker::{Render, SimError, Worker, WorkerSetup};
+use super::worker::{Render, SimWorkerError, Worker, WorkerSetup};
 use crate::data::labels_file::{put_attr, put_str};
 use crate::data::libero::{Ctx, DataError, LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
 use crate::data::libero_writer::{DemoRecord, LiberoWriter, DATA_STR_ATTRS};
@@ -35,7 +35,7 @@ use crate::data::libero_writer::{DemoRecord, LiberoWriter, DATA_STR_ATTRS};
 #[derive(Debug, thiserror::Error)]
 pub enum CollectError {
     #[error(transparent)]
-    Sim(#[from] SimError),
+    Sim(#[from] SimWorkerError),
     #[error(transparent)]
     Data(#[from] DataError),
     #[error(transparent)]
@@ -108,7 +108,7 @@ pub fn expert_episode(
     let what = format!("EXPERT seed {seed}");
     let r = match w.request(m, Kind::ExpertDone, &what, timeout) {
         Ok(r) => r,
-        Err(SimError::Remote {
+        Err(SimWorkerError::Remote {
             code: Some(c),
             message,
             ..

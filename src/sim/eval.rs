@@ -14,7 +14,7 @@ use image::RgbImage;
 
 use super::results::{EpisodeKey, EpisodeLog, EpisodeRecord, Outcome};
 use super::video::{Overlay, VideoFrame, VideoWriter};
-use super::worker::{camera_for_view, Obs, Render, SimError, TaskInfo, Worker, WorkerSetup};
+use super::worker::{camera_for_view, Obs, Render, SimWorkerError, TaskInfo, Worker, WorkerSetup};
 use crate::policy::{Policy, PolicyError, PolicyObservation, PolicyOutput};
 
 use super::suite::SUITES;
@@ -172,13 +172,13 @@ fn policy_loop(policy: &Policy, rx: Receiver<PolicyRequest>, batches: &AtomicUsi
 
 /// What goes wrong in one attempt at an episode.
 enum AttemptError {
-    Sim(SimError),
+    Sim(SimWorkerError),
     Policy(String),
     Interrupted,
 }
 
-impl From<SimError> for AttemptError {
-    fn from(e: SimError) -> Self {
+impl From<SimWorkerError> for AttemptError {
+    fn from(e: SimWorkerError) -> Self {
         AttemptError::Sim(e)
     }
 }
@@ -333,7 +333,7 @@ fn open_task(slot: &mut Slot, key: &EpisodeKey, sh: &Shared) -> Result<TaskInfo,
         None => return Err(AttemptError::Policy("internal: no task".into())),
     };
     if key.init_state >= info.num_init_states {
-        return Err(AttemptError::Sim(SimError::Setup(format!(
+        return Err(AttemptError::Sim(SimWorkerError::Setup(format!(
             "{} task {} has {} initial states, episode asks for {}",
             key.suite, key.task_id, info.num_init_states, key.init_state
         ))));
@@ -473,7 +473,7 @@ pub enum EvalError {
     Policy { episode: String, message: String },
     /// The simulator cannot run the episodes as asked (a missing task, a bad set-up).
     #[error("{0}")]
-    Setup(SimError),
+    Setup(SimWorkerError),
     /// The episode log could not be appended to.
     #[error("{0}")]
     Log(String),
@@ -649,7 +649,7 @@ fn episode(
                     w.kill();
                 }
                 slot.task = None;
-                if matches!(e, SimError::Setup(_)) {
+                if matches!(e, SimWorkerError::Setup(_)) {
                     run.fail(sh, EvalError::Setup(e));
                     return None;
                 }

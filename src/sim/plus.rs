@@ -49,7 +49,7 @@ pub enum PlusError {
     #[error("--plus-suites: {0:?} is not a LIBERO-Plus suite ({list})", list = PLUS_SUITES.join(", "))]
     UnknownSuite(String),
     #[error("listing LIBERO-Plus tasks: {0}")]
-    Worker(#[from] crate::sim::worker::SimError),
+    Worker(#[from] crate::sim::worker::SimWorkerError),
 }
 
 /// One LIBERO-Plus task as the worker's LIST reports it.

@@ -8,7 +8,7 @@
 //! success check first holds.
 use std::path::{Path, PathBuf};
 
-use super::worker::{Obs, Render, SimError, Worker, WorkerSetup, CAMERAS};
+use super::worker::{Obs, Render, SimWorkerError, Worker, WorkerSetup, CAMERAS};
 use crate::data::libero::{flip_rows, DataError, LiberoFile};
 use crate::data::libero_writer::{DemoRecord, LiberoWriter, DATA_STR_ATTRS};
 
@@ -17,7 +17,7 @@ pub enum ReplayError {
     #[error(transparent)]
     Data(#[from] DataError),
     #[error(transparent)]
-    Sim(#[from] SimError),
+    Sim(#[from] SimWorkerError),
     #[error("{0}")]
     Invalid(String),
 }

@@ -24,6 +24,7 @@ use std::thread::JoinHandle;
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, Rgb, RgbImage, Rgba, RgbaImage};
 
+use crate::util::path_io::PathIoError;
 use crate::viz::{
     draw_text, font, render_panel, side_by_side, text_height, Panel, Style, TrajPoint, TITLE_BG,
     TITLE_FG,
@@ -62,13 +63,8 @@ pub struct VideoFrame {
 /// Errors from writing videos; each names the video file (the final name).
 #[derive(Debug, thiserror::Error)]
 pub enum VideoError {
-    #[error("{}: cannot {what}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        what: &'static str,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] PathIoError),
     #[error("{}: cannot encode GIF frame: {source}", path.display())]
     Encode {
         path: PathBuf,
@@ -376,10 +372,10 @@ fn with_ext(base: &Path, ext: &str) -> PathBuf {
 
 /// The temporary to write `path` through, after removing those of killed runs.
 fn temp_for(path: &Path) -> Result<PathBuf> {
-    let io = |source| VideoError::Io {
-        path: path.to_path_buf(),
-        what: "prepare the temporary file",
-        source,
+    let io = |source| {
+        VideoError::Io(PathIoError::doing(path, "prepare the temporary file")(
+            source,
+        ))
     };
     crate::util::fs::remove_stale_temporaries(path).map_err(io)?;
     crate::util::fs::temp_path(path).map_err(io)
@@ -405,55 +401,53 @@ impl VideoWriter {
                 Self::create_mp4(path_without_ext, fps, &ffmpeg)
             }
             Format::Gif => {
-                let path = with_ext(path_without_ext, "gif");
-                if fps == 0 {
-                    return Err(VideoError::Fps { path });
-                }
-                let tmp = temp_for(&path)?;
-                let file = File::create(&tmp).map_err(|source| VideoError::Io {
-                    path: path.clone(),
-                    what: "create the video file",
-                    source,
-                })?;
+                let (path, tmp) = Self::prepare(path_without_ext, "gif", fps)?;
+                let file = File::create(&tmp)
+                    .map_err(PathIoError::doing(&path, "create the video file"))?;
                 let file = SharedFile(Arc::new(Mutex::new(BufWriter::new(file))));
                 // GIF delays are in 1/100 s, and players slow anything under 2/100 s down.
                 let cs = ((100.0 / fps as f64).round() as u32).max(2);
-                Ok(VideoWriter {
-                    path,
-                    tmp,
-                    fps,
-                    size: None,
-                    frames: 0,
-                    backend: Backend::Gif {
-                        encoder: None,
-                        file,
-                        delay: Delay::from_numer_denom_ms(cs * 10, 1),
-                    },
-                    finished: false,
-                })
+                let backend = Backend::Gif {
+                    encoder: None,
+                    file,
+                    delay: Delay::from_numer_denom_ms(cs * 10, 1),
+                };
+                Ok(Self::start(path, tmp, fps, backend))
             }
         }
     }
 
     /// An MP4 video written by the given `ffmpeg` executable, started at the first frame.
     pub fn create_mp4(path_without_ext: &Path, fps: u32, ffmpeg: &Path) -> Result<Self> {
-        let path = with_ext(path_without_ext, "mp4");
+        let (path, tmp) = Self::prepare(path_without_ext, "mp4", fps)?;
+        let backend = Backend::Mp4 {
+            program: ffmpeg.to_path_buf(),
+            process: None,
+        };
+        Ok(Self::start(path, tmp, fps, backend))
+    }
+
+    /// `(final path, temporary)` of a video with extension `ext`; refuses 0 fps.
+    fn prepare(path_without_ext: &Path, ext: &str, fps: u32) -> Result<(PathBuf, PathBuf)> {
+        let path = with_ext(path_without_ext, ext);
         if fps == 0 {
             return Err(VideoError::Fps { path });
         }
         let tmp = temp_for(&path)?;
-        Ok(VideoWriter {
+        Ok((path, tmp))
+    }
+
+    /// A writer of no frames yet.
+    fn start(path: PathBuf, tmp: PathBuf, fps: u32, backend: Backend) -> Self {
+        VideoWriter {
             path,
             tmp,
             fps,
             size: None,
             frames: 0,
-            backend: Backend::Mp4 {
-                program: ffmpeg.to_path_buf(),
-                process: None,
-            },
+            backend,
             finished: false,
-        })
+        }
     }
 
     /// The file [`VideoWriter::finish`] produces.
@@ -480,8 +474,8 @@ impl VideoWriter {
     }
 
     fn io(&self, what: &'static str) -> impl FnOnce(std::io::Error) -> VideoError {
-        let path = self.path.clone();
-        move |source| VideoError::Io { path, what, source }
+        let err = PathIoError::doing(&self.path, what);
+        move |source| VideoError::Io(err(source))
     }
 
     fn ffmpeg_error(path: &Path, program: &Path, process: &mut Ffmpeg, what: &str) -> VideoError {

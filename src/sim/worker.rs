@@ -36,7 +36,7 @@ pub fn camera_for_view(view: &str) -> Option<&'static str> {
 
 /// What can go wrong with a worker.
 #[derive(Debug, thiserror::Error)]
-pub enum SimError {
+pub enum SimWorkerError {
     #[error("simulator venv: {0}")]
     Setup(String),
     #[error("cannot start worker {id} ({python}): {source}")]
@@ -78,17 +78,20 @@ pub enum SimError {
     },
 }
 
-impl SimError {
+impl SimWorkerError {
     /// The task cannot be built because assets are missing (LIBERO-Plus without its extra
     /// assets): report it as unavailable, not as a failure.
     pub fn unavailable(&self) -> bool {
-        matches!(self, SimError::Remote { code: Some(c), .. } if c == "unavailable")
+        matches!(self, SimWorkerError::Remote { code: Some(c), .. } if c == "unavailable")
     }
 
     /// Whether the process is gone or unusable (restart it), as opposed to a Python exception in
     /// a live worker.
     pub fn worker_lost(&self) -> bool {
-        !matches!(self, SimError::Remote { .. } | SimError::Setup(_))
+        !matches!(
+            self,
+            SimWorkerError::Remote { .. } | SimWorkerError::Setup(_)
+        )
     }
 }
 
@@ -109,7 +112,7 @@ pub struct WorkerSetup {
 impl WorkerSetup {
     /// The venv's interpreter and the worker script of this checkout. `venv` defaults to
     /// `$FRAM_SIM_VENV`, else `.venv` in the project (where `scripts/setup-sim.sh` puts it).
-    pub fn locate(venv: Option<&Path>, script: Option<&Path>) -> Result<Self, SimError> {
+    pub fn locate(venv: Option<&Path>, script: Option<&Path>) -> Result<Self, SimWorkerError> {
         Self::locate_flavour(Flavour::Libero, venv, script)
     }
 
@@ -120,7 +123,7 @@ impl WorkerSetup {
         flavour: Flavour,
         venv: Option<&Path>,
         script: Option<&Path>,
-    ) -> Result<Self, SimError> {
+    ) -> Result<Self, SimWorkerError> {
         let root = project_root();
         let (var, dir, setup_cmd) = match flavour {
             Flavour::Libero => ("FRAM_SIM_VENV", ".venv", "bash scripts/setup-sim.sh"),
@@ -139,7 +142,7 @@ impl WorkerSetup {
         };
         let python = venv.join("bin").join("python");
         if !python.exists() {
-            return Err(SimError::Setup(format!(
+            return Err(SimWorkerError::Setup(format!(
                 "no Python at {}: run `{setup_cmd}` to create the simulator venv (or pass --venv DIR / set {var})",
                 python.display()
             )));
@@ -148,7 +151,7 @@ impl WorkerSetup {
             .map(Path::to_path_buf)
             .unwrap_or_else(|| root.join("scripts/sim/fram_sim_worker.py"));
         if !script.exists() {
-            return Err(SimError::Setup(format!(
+            return Err(SimWorkerError::Setup(format!(
                 "worker script {} not found (pass --worker-script)",
                 script.display()
             )));
@@ -404,7 +407,7 @@ const TAIL_LINES: usize = 15;
 impl Worker {
     /// Starts the process (headless EGL rendering unless the caller's environment chose a
     /// backend) and checks it speaks this protocol version.
-    pub fn spawn(setup: &WorkerSetup, id: usize) -> Result<Self, SimError> {
+    pub fn spawn(setup: &WorkerSetup, id: usize) -> Result<Self, SimWorkerError> {
         let mut cmd = Command::new(&setup.python);
         cmd.arg("-u")
             .arg(&setup.script)
@@ -419,7 +422,7 @@ impl Worker {
                 cmd.env(k, v);
             }
         }
-        let mut child = cmd.spawn().map_err(|source| SimError::Spawn {
+        let mut child = cmd.spawn().map_err(|source| SimWorkerError::Spawn {
             id,
             python: setup.python.display().to_string(),
             source,
@@ -429,7 +432,7 @@ impl Worker {
             (child.stdin.take(), child.stdout.take(), child.stderr.take())
         else {
             let _ = child.kill();
-            return Err(SimError::Setup("worker pipes missing".into()));
+            return Err(SimWorkerError::Setup("worker pipes missing".into()));
         };
         let tail = Arc::new(Mutex::new(VecDeque::new()));
         {
@@ -493,7 +496,7 @@ impl Worker {
         )?;
         let protocol = hello.meta_u64("protocol").unwrap_or(0);
         if protocol != u64::from(super::protocol::VERSION) {
-            return Err(SimError::Protocol {
+            return Err(SimWorkerError::Protocol {
                 id,
                 request: "HELLO".into(),
                 source: ProtocolError::Version(protocol as u16),
@@ -528,12 +531,12 @@ impl Worker {
         expect: Kind,
         what: &str,
         timeout: Duration,
-    ) -> Result<Message, SimError> {
+    ) -> Result<Message, SimWorkerError> {
         let sent = write_message(&mut self.stdin, &msg);
         if let Err(e) = sent {
             return Err(match e {
                 ProtocolError::Io(_) => self.died(what),
-                source => SimError::Protocol {
+                source => SimWorkerError::Protocol {
                     id: self.id,
                     request: what.into(),
                     source,
@@ -542,14 +545,14 @@ impl Worker {
         }
         match self.replies.recv_timeout(timeout) {
             Ok(Ok(m)) if m.kind == expect => Ok(m),
-            Ok(Ok(m)) if m.kind == Kind::Error => Err(SimError::Remote {
+            Ok(Ok(m)) if m.kind == Kind::Error => Err(SimWorkerError::Remote {
                 id: self.id,
                 request: what.into(),
                 message: m.meta_str("message").unwrap_or("(no message)").to_owned(),
                 traceback: m.meta_str("traceback").unwrap_or("").to_owned(),
                 code: m.meta_str("code").ok().map(str::to_owned),
             }),
-            Ok(Ok(m)) => Err(SimError::Protocol {
+            Ok(Ok(m)) => Err(SimWorkerError::Protocol {
                 id: self.id,
                 request: what.into(),
                 source: ProtocolError::Meta(format!(
@@ -561,7 +564,7 @@ impl Worker {
             | Err(RecvTimeoutError::Disconnected) => Err(self.died(what)),
             Ok(Err(source)) => {
                 self.kill();
-                Err(SimError::Protocol {
+                Err(SimWorkerError::Protocol {
                     id: self.id,
                     request: what.into(),
                     source,
@@ -569,7 +572,7 @@ impl Worker {
             }
             Err(RecvTimeoutError::Timeout) => {
                 self.kill();
-                Err(SimError::Timeout {
+                Err(SimWorkerError::Timeout {
                     id: self.id,
                     request: what.into(),
                     seconds: timeout.as_secs_f64(),
@@ -579,14 +582,14 @@ impl Worker {
         }
     }
 
-    fn died(&mut self, what: &str) -> SimError {
+    fn died(&mut self, what: &str) -> SimWorkerError {
         // Give the stderr reader a moment to collect the traceback.
         let status = match self.child.wait() {
             Ok(s) => s.to_string(),
             Err(e) => format!("wait failed: {e}"),
         };
         std::thread::sleep(Duration::from_millis(50));
-        SimError::Died {
+        SimWorkerError::Died {
             id: self.id,
             request: what.into(),
             status,
@@ -607,7 +610,7 @@ impl Worker {
         task_id: usize,
         image_size: usize,
         seed: u64,
-    ) -> Result<TaskInfo, SimError> {
+    ) -> Result<TaskInfo, SimWorkerError> {
         let m = json!({"suite": suite, "task_id": task_id, "image_size": image_size, "seed": seed});
         self.open(m, &format!("OPEN {suite} task {task_id}"))
     }
@@ -618,15 +621,15 @@ impl Worker {
         file: &Path,
         image_size: usize,
         seed: u64,
-    ) -> Result<TaskInfo, SimError> {
+    ) -> Result<TaskInfo, SimWorkerError> {
         let m = json!({"demo_file": file, "image_size": image_size, "seed": seed});
         self.open(m, &format!("OPEN {}", file.display()))
     }
 
-    fn open(&mut self, meta: Value, what: &str) -> Result<TaskInfo, SimError> {
+    fn open(&mut self, meta: Value, what: &str) -> Result<TaskInfo, SimWorkerError> {
         let t = self.setup.open_timeout;
         let r = self.request(Message::new(Kind::Open, meta), Kind::Opened, what, t)?;
-        let bad = |source: ProtocolError| SimError::Protocol {
+        let bad = |source: ProtocolError| SimWorkerError::Protocol {
             id: self.id,
             request: what.into(),
             source,
@@ -641,9 +644,9 @@ impl Worker {
         })
     }
 
-    fn obs(&mut self, msg: Message, what: &str, timeout: Duration) -> Result<Obs, SimError> {
+    fn obs(&mut self, msg: Message, what: &str, timeout: Duration) -> Result<Obs, SimWorkerError> {
         let r = self.request(msg, Kind::Obs, what, timeout)?;
-        Obs::decode(&r).map_err(|source| SimError::Protocol {
+        Obs::decode(&r).map_err(|source| SimWorkerError::Protocol {
             id: self.id,
             request: what.into(),
             source,
@@ -660,7 +663,7 @@ impl Worker {
         index: usize,
         seed: u64,
         robot_init_qpos: bool,
-    ) -> Result<Obs, SimError> {
+    ) -> Result<Obs, SimWorkerError> {
         // np.random.seed takes 32 bits.
         let seed = seed & 0xffff_ffff;
         let mut meta = json!({"init_state": index, "seed": seed});
@@ -675,7 +678,11 @@ impl Worker {
 
     /// Resets to a recorded MuJoCo state (LIBERO's `states[t]`), returning the simulator state
     /// too when asked.
-    pub fn reset_state(&mut self, state: &[f64], with_sim_state: bool) -> Result<Obs, SimError> {
+    pub fn reset_state(
+        &mut self,
+        state: &[f64],
+        with_sim_state: bool,
+    ) -> Result<Obs, SimWorkerError> {
         self.reset_state_seeded(state, None, with_sim_state)
     }
 
@@ -686,7 +693,7 @@ impl Worker {
         state: &[f64],
         seed: Option<u64>,
         with_sim_state: bool,
-    ) -> Result<Obs, SimError> {
+    ) -> Result<Obs, SimWorkerError> {
         let mut meta = json!({"sim_state": true, "with_sim_state": with_sim_state});
         if let Some(seed) = seed {
             // np.random.seed takes 32 bits.
@@ -708,7 +715,7 @@ impl Worker {
         render: Render,
         stop_on_success: bool,
         with_sim_state: bool,
-    ) -> Result<Obs, SimError> {
+    ) -> Result<Obs, SimWorkerError> {
         let flat: Vec<f32> = actions.iter().flatten().copied().collect();
         let render = match render {
             Render::Last => "last",
@@ -728,7 +735,7 @@ impl Worker {
     pub fn list_tasks(
         &mut self,
         suites: &[&str],
-    ) -> Result<Vec<crate::sim::plus::PlusTask>, SimError> {
+    ) -> Result<Vec<crate::sim::plus::PlusTask>, SimWorkerError> {
         let t = self.setup.open_timeout;
         let mut tasks = Vec::new();
         let mut offset = Some(0u64);
@@ -739,7 +746,7 @@ impl Worker {
                 "LIST",
                 t,
             )?;
-            let bad = |e: String| SimError::Protocol {
+            let bad = |e: String| SimWorkerError::Protocol {
                 id: self.id,
                 request: "LIST".into(),
                 source: ProtocolError::Meta(e),
@@ -764,7 +771,7 @@ impl Worker {
     }
 
     /// Asks the worker to sleep (tests: a worker that hangs).
-    pub fn sleep(&mut self, seconds: f64, timeout: Duration) -> Result<(), SimError> {
+    pub fn sleep(&mut self, seconds: f64, timeout: Duration) -> Result<(), SimWorkerError> {
         let m = Message::new(Kind::Sleep, json!({"seconds": seconds}));
         self.request(m, Kind::Slept, "SLEEP", timeout).map(|_| ())
     }
@@ -890,7 +897,7 @@ mod tests {
         let (_d, setup) = fake("echo 'Loading robosuite... done'; sleep 5\n");
         let err = Worker::spawn(&setup, 0).err().expect("garbage");
         let msg = err.to_string();
-        assert!(matches!(err, SimError::Protocol { .. }), "{msg}");
+        assert!(matches!(err, SimWorkerError::Protocol { .. }), "{msg}");
         assert!(msg.contains("something else printing"), "{msg}");
     }
 
@@ -913,7 +920,7 @@ mod tests {
         let (_d, setup) = fake("echo 'ImportError: no module named robosuite' >&2; exit 3\n");
         let err = Worker::spawn(&setup, 7).err().expect("died");
         let msg = err.to_string();
-        assert!(matches!(err, SimError::Died { id: 7, .. }), "{msg}");
+        assert!(matches!(err, SimWorkerError::Died { id: 7, .. }), "{msg}");
         assert!(
             msg.contains("exit status: 3") && msg.contains("no module named robosuite"),
             "{msg}"
@@ -929,7 +936,7 @@ mod tests {
         let pid = w.pid();
         let t0 = std::time::Instant::now();
         let err = w.sleep(60.0, Duration::from_millis(500)).expect_err("hang");
-        assert!(matches!(err, SimError::Timeout { .. }), "{err}");
+        assert!(matches!(err, SimWorkerError::Timeout { .. }), "{err}");
         assert!(t0.elapsed() < Duration::from_secs(5));
         // Killed and reaped: the pid is gone.
         assert!(

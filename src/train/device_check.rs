@@ -27,6 +27,7 @@ use crate::model::{
 };
 use crate::train::config::{ConfigFile, Precision};
 use crate::train::run::{run, RunOptions};
+use crate::util::path_io::PathIoError;
 
 /// What can stop the check (a failed comparison is a result, not an error).
 #[derive(Debug, thiserror::Error)]
@@ -37,12 +38,8 @@ pub enum DeviceCheckError {
     Label { path: String, message: String },
     #[error("training at batch {batch}: {message}")]
     Train { batch: usize, message: String },
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] PathIoError),
 }
 
 /// What to check.
@@ -610,10 +607,7 @@ fn label(demos: &[PathBuf], out: &Path) -> Result<(), DeviceCheckError> {
         message,
     };
     let inputs = crate::data::files::collect_inputs(demos).map_err(|e| err(out, e.to_string()))?;
-    std::fs::create_dir_all(out).map_err(|source| DeviceCheckError::Io {
-        path: out.display().to_string(),
-        source,
-    })?;
+    std::fs::create_dir_all(out).map_err(PathIoError::at(out))?;
     let settings = JobSettings {
         previews: 0,
         ..JobSettings::default()
@@ -655,10 +649,7 @@ fn train_run(
     t.metrics_every = opts.steps as usize;
     let run_dir = opts.work.join(format!("train-b{batch}"));
     if run_dir.exists() {
-        std::fs::remove_dir_all(&run_dir).map_err(|source| DeviceCheckError::Io {
-            path: run_dir.display().to_string(),
-            source,
-        })?;
+        std::fs::remove_dir_all(&run_dir).map_err(PathIoError::at(&run_dir))?;
     }
     let ro = RunOptions {
         run_dir,

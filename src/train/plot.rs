@@ -31,7 +31,7 @@ use image::{Rgb, RgbImage};
 use serde::de::{Deserializer, MapAccess, Visitor};
 use serde::Deserialize;
 
-use crate::viz::{draw_text, save_png, text_height, text_width, VizError};
+use crate::viz::{draw_text, save_png, text_height, text_width, Rect, VizError};
 
 /// Width of the plot image.
 pub const PLOT_WIDTH: u32 = 1200;
@@ -906,53 +906,8 @@ fn tint(c: Rgb<u8>, amount: f32) -> Rgb<u8> {
 // Raster primitives
 // ---------------------------------------------------------------------------
 
-/// Half-open pixel rectangle `[x0, x1) × [y0, y1)`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Rect {
-    x0: i64,
-    y0: i64,
-    x1: i64,
-    y1: i64,
-}
-
-impl Rect {
-    fn new(x0: i32, y0: i32, x1: i32, y1: i32) -> Self {
-        Self::new_i64(x0.into(), y0.into(), x1.into(), y1.into())
-    }
-
-    fn new_i64(x0: i64, y0: i64, x1: i64, y1: i64) -> Self {
-        Self { x0, y0, x1, y1 }
-    }
-
-    fn hline(x0: i64, x1: i64, y: i64) -> Self {
-        Self::new_i64(x0, y, x1, y + 1)
-    }
-
-    fn vline(x: i64, y0: i64, y1: i64) -> Self {
-        Self::new_i64(x, y0, x + 1, y1)
-    }
-
-    /// Shrunk by `d` on every side (grown for negative `d`).
-    fn inset(self, d: i64) -> Self {
-        Self::new_i64(self.x0 + d, self.y0 + d, self.x1 - d, self.y1 - d)
-    }
-
-    fn clip(self, r: Rect) -> Self {
-        Self::new_i64(
-            r.x0.max(self.x0),
-            r.y0.max(self.y0),
-            r.x1.min(self.x1),
-            r.y1.min(self.y1),
-        )
-    }
-
-    fn contains(&self, x: i64, y: i64) -> bool {
-        x >= self.x0 && x < self.x1 && y >= self.y0 && y < self.y1
-    }
-}
-
 fn fill(img: &mut RgbImage, r: Rect, color: Rgb<u8>) {
-    let r = Rect::new_i64(0, 0, img.width() as i64, img.height() as i64).clip(r);
+    let r = Rect::of(img).clip(r);
     for y in r.y0..r.y1 {
         for x in r.x0..r.x1 {
             img.put_pixel(x as u32, y as u32, color);
@@ -969,7 +924,7 @@ fn frame(img: &mut RgbImage, r: Rect, color: Rgb<u8>) {
 
 /// Line through pixel-space points, `width` pixels thick, clipped to `clip`.
 fn polyline(img: &mut RgbImage, clip: Rect, pts: &[(f64, f64)], color: Rgb<u8>, width: i64) {
-    let clip = Rect::new_i64(0, 0, img.width() as i64, img.height() as i64).clip(clip);
+    let clip = Rect::of(img).clip(clip);
     let mut plot = |x: i64, y: i64| {
         for oy in 0..width {
             for ox in 0..width {

@@ -773,14 +773,11 @@ fn spawn_loader(
     let handle = std::thread::spawn(move || {
         for s in from..to {
             let (samples, epoch) = step_samples(&ds, seed, s, batch);
-            let r = ds
-                .batch_normalized(
-                    &samples,
-                    size,
-                    augment.as_ref().map(|a| (a, seed ^ s.wrapping_mul(31))),
-                    0,
-                )
-                .map(|b| (s, epoch, b, samples));
+            let draws = augment.as_ref().map(|a| (a, seed ^ s.wrapping_mul(31)));
+            let r = ds.batch(&samples, size, draws, 0).map(|mut b| {
+                ds.normalize_batch(&mut b);
+                (s, epoch, b, samples)
+            });
             if tx.send(r).is_err() {
                 return;
             }
@@ -863,7 +860,8 @@ fn validation(
     let (mut sums, mut n) = ([0f64; 5], 0usize);
     let (mut px, mut px_n) = (0f64, 0f64);
     for (bi, chunk) in picked.chunks(tc.batch_size).enumerate() {
-        let b = ds.batch_normalized(chunk, cfg.model.image_size, None, 0)?;
+        let mut b = ds.batch(chunk, cfg.model.image_size, None, 0)?;
+        ds.normalize_batch(&mut b);
         let instr: Vec<&str> = chunk.iter().map(|x| ds.instruction(*x)).collect();
         let x = to_tensors(&b, &instr, text, dev)?;
         let (a0, tau) = noise(

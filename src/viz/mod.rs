@@ -855,17 +855,56 @@ fn text_outlined(
 // Raster primitives (all clipped to a rectangle)
 // ---------------------------------------------------------------------------
 
-/// Half-open pixel rectangle `[x0,x1) × [y0,y1)`.
-#[derive(Debug, Clone, Copy)]
-struct Rect {
-    x0: i64,
-    y0: i64,
-    x1: i64,
-    y1: i64,
+/// Half-open pixel rectangle `[x0,x1) × [y0,y1)`; also the raster primitive of the training
+/// curves (`crate::train::plot`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Rect {
+    pub(crate) x0: i64,
+    pub(crate) y0: i64,
+    pub(crate) x1: i64,
+    pub(crate) y1: i64,
 }
 
 impl Rect {
-    fn of(img: &RgbImage) -> Rect {
+    pub(crate) fn new(x0: i32, y0: i32, x1: i32, y1: i32) -> Self {
+        Self::new_i64(x0.into(), y0.into(), x1.into(), y1.into())
+    }
+
+    pub(crate) fn new_i64(x0: i64, y0: i64, x1: i64, y1: i64) -> Self {
+        Self { x0, y0, x1, y1 }
+    }
+
+    /// The one-pixel-high row `[x0, x1) × {y}`.
+    pub(crate) fn hline(x0: i64, x1: i64, y: i64) -> Self {
+        Self::new_i64(x0, y, x1, y + 1)
+    }
+
+    /// The one-pixel-wide column `{x} × [y0, y1)`.
+    pub(crate) fn vline(x: i64, y0: i64, y1: i64) -> Self {
+        Self::new_i64(x, y0, x + 1, y1)
+    }
+
+    /// Shrunk by `d` on every side (grown for negative `d`).
+    pub(crate) fn inset(self, d: i64) -> Self {
+        Self::new_i64(self.x0 + d, self.y0 + d, self.x1 - d, self.y1 - d)
+    }
+
+    /// The intersection with `r`.
+    pub(crate) fn clip(self, r: Rect) -> Self {
+        Self::new_i64(
+            r.x0.max(self.x0),
+            r.y0.max(self.y0),
+            r.x1.min(self.x1),
+            r.y1.min(self.y1),
+        )
+    }
+
+    pub(crate) fn contains(&self, x: i64, y: i64) -> bool {
+        x >= self.x0 && x < self.x1 && y >= self.y0 && y < self.y1
+    }
+
+    /// The whole of `img`.
+    pub(crate) fn of(img: &RgbImage) -> Rect {
         Rect {
             x0: 0,
             y0: 0,

@@ -3,10 +3,15 @@
 #![allow(dead_code)]
 
 pub mod cameras;
+pub mod deploy;
 pub mod norm;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+use fram::model::checkpoint::{self, CheckpointMeta, WeightSourceSpec};
+use fram::model::normalize::Normalization;
+use fram::model::FramConfig;
 
 /// The repository root.
 pub fn root() -> PathBuf {
@@ -96,6 +101,17 @@ pub enum Arms {
     DualUr,
 }
 
+/// `configs/tiny.toml`'s text (or its `[model]` part) reshaped for the dual UR5e: two wrist
+/// views, 20-D state, 14-D actions.
+pub fn dual_arm(tiny: &str) -> String {
+    tiny.replace(
+        "views = [\"agentview\", \"eye_in_hand\"]",
+        "views = [\"left_wrist\", \"right_wrist\"]",
+    )
+    .replace("state_dim = 10 ", "state_dim = 20 ")
+    .replace("action_dim = 7 ", "action_dim = 14 ")
+}
+
 /// A tiny untrained checkpoint (`configs/tiny.toml`'s model, identity normalisation) made by
 /// `fram-train init`, shaped for `arms`; returns its name (`dir/tiny` or `dir/tiny_dual`).
 pub fn tiny_checkpoint(dir: &Path, arms: Arms) -> PathBuf {
@@ -104,13 +120,7 @@ pub fn tiny_checkpoint(dir: &Path, arms: Arms) -> PathBuf {
     let stem = match arms {
         Arms::Libero => "tiny",
         Arms::DualUr => {
-            model = model
-                .replace(
-                    "views = [\"agentview\", \"eye_in_hand\"]",
-                    "views = [\"left_wrist\", \"right_wrist\"]",
-                )
-                .replace("state_dim = 10 ", "state_dim = 20 ")
-                .replace("action_dim = 7 ", "action_dim = 14 ");
+            model = dual_arm(&model);
             "tiny_dual"
         }
     };
@@ -124,4 +134,17 @@ pub fn tiny_checkpoint(dir: &Path, arms: Arms) -> PathBuf {
         .arg(&name));
     assert!(ok, "{text}");
     name
+}
+
+/// The metadata of an untrained checkpoint of `model` with its text encoder from `text_weights`:
+/// no data statistics to scale by (identity normalisation), no image provenance.
+pub fn untrained_meta(model: &FramConfig, text_weights: WeightSourceSpec) -> CheckpointMeta {
+    CheckpointMeta {
+        format: checkpoint::FORMAT.into(),
+        model: model.clone(),
+        text_weights,
+        info: Default::default(),
+        normalization: Some(Normalization::identity(model.action_dim, model.state_dim)),
+        images: None,
+    }
 }

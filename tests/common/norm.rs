@@ -8,8 +8,9 @@ pub fn normalized_action_stats(ds: &Dataset) -> Vec<(f64, f64, f64)> {
     let mut cols: Vec<Vec<f64>> = Vec::new();
     let mut raw: Vec<(f64, f64)> = Vec::new();
     for chunk in samples.chunks(64) {
-        let n = ds.batch_normalized(chunk, 8, None, 0).expect("batch");
         let r = ds.batch(chunk, 8, None, 0).expect("batch");
+        let mut n = r.clone();
+        ds.normalize_batch(&mut n);
         let da = n.action_dim;
         if cols.is_empty() {
             cols = vec![Vec::new(); da];

@@ -28,6 +28,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::util::invalid::Invalid;
+use crate::util::path_io::PathIoError;
 
 /// Name of the episode log inside an output directory.
 pub const LOG_FILE: &str = "episodes.jsonl";
@@ -44,13 +45,8 @@ const MAX_DUP_WARNINGS: usize = 20;
 /// Errors of this module; each names the file (and line) concerned.
 #[derive(Debug, thiserror::Error)]
 pub enum ResultsError {
-    #[error("{}: cannot {what}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        what: &'static str,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] PathIoError),
     #[error("{}:{line}: {reason}", path.display())]
     Corrupt {
         path: PathBuf,
@@ -81,8 +77,8 @@ pub enum ResultsError {
 type Result<T, E = ResultsError> = std::result::Result<T, E>;
 
 fn io_err(path: &Path, what: &'static str) -> impl FnOnce(std::io::Error) -> ResultsError {
-    let path = path.to_path_buf();
-    move |source| ResultsError::Io { path, what, source }
+    let err = PathIoError::doing(path, what);
+    move |source| ResultsError::Io(err(source))
 }
 
 /// Writes `bytes` to `path` atomically ([`crate::util::fs::write_bytes`]): on failure `path` is

@@ -318,11 +318,8 @@ pub fn markdown(s: &Summary) -> String {
 pub fn write_summary(dir: &Path, summary: &Summary) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir, "create the output directory"))?;
     let json_path = dir.join(SUMMARY_JSON);
-    let mut json = serde_json::to_string_pretty(summary).map_err(|e| ResultsError::Io {
-        path: json_path.clone(),
-        what: "serialise the summary",
-        source: std::io::Error::other(e),
-    })?;
+    let mut json = serde_json::to_string_pretty(summary)
+        .map_err(|e| io_err(&json_path, "serialise the summary")(std::io::Error::other(e)))?;
     json.push('\n');
     write_atomic(&json_path, json.as_bytes())?;
     write_atomic(&dir.join(SUMMARY_MD), markdown(summary).as_bytes())
