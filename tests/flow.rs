@@ -13,7 +13,7 @@ use fram::model::init::seeded_var_builder;
 use fram::model::loss::{flow_interpolation, masked_mse};
 use fram::model::resnet::ResNet18Trunk;
 use fram::model::{
-    trainable_vars, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
+    trainable_vars, Batch, FlowNoise, Fram, FramConfig, LossWeights, Targets, Variant,
 };
 use fram::train::optim::{backbone_groups, Adam, AdamConfig, BACKBONE_PREFIX};
 
@@ -226,49 +226,20 @@ fn training_pair_matches_the_sampler_convention() {
 
 // ---- Model fixtures ---------------------------------------------------------------------------
 
-struct Inputs {
-    images: Tensor,
-    state: Tensor,
-    tokens: Tensor,
-    emb: Tensor,
-    actions: Tensor,
-    mask: Tensor,
-    traj: Tensor,
-    valid: Tensor,
-}
-
-impl Inputs {
-    fn random(cfg: &FramConfig, b: usize, rng: &mut Rng) -> Self {
-        let v = cfg.views.len();
-        let s = cfg.image_size;
-        Self {
-            images: rng.uniform_t(0.0, 1.0, &[b, v, 3, s, s]),
-            state: rng.normal_t(&[b, cfg.state_dim]),
-            tokens: rng.normal_t(&[b, 8, cfg.text.hidden_size]),
-            emb: rng.normal_t(&[b, cfg.text.hidden_size]),
-            actions: rng.normal_t(&[b, cfg.horizon, cfg.action_dim]),
-            mask: Tensor::ones((b, cfg.horizon), DType::F32, &CPU).expect("mask"),
-            traj: (rng.normal_t(&[b, v, cfg.k, 9]) * 0.5).expect("traj"),
-            valid: Tensor::ones((b, v, cfg.k), DType::F32, &CPU).expect("valid"),
-        }
-    }
-
-    fn obs(&self) -> Observation<'_> {
-        Observation {
-            images: &self.images,
-            state: &self.state,
-            text_tokens: &self.tokens,
-            text_emb: &self.emb,
-        }
-    }
-
-    fn targets<'a>(&'a self, actions: &'a Tensor) -> Targets<'a> {
-        Targets {
-            actions,
-            action_mask: &self.mask,
-            traj: &self.traj,
-            traj_valid: &self.valid,
-        }
+/// A random batch of `b` samples for `cfg` (uniform images, normal state, text and actions, all
+/// steps and label points valid).
+fn random_inputs(cfg: &FramConfig, b: usize, rng: &mut Rng) -> Batch {
+    let v = cfg.views.len();
+    let s = cfg.image_size;
+    Batch {
+        images: rng.uniform_t(0.0, 1.0, &[b, v, 3, s, s]),
+        state: rng.normal_t(&[b, cfg.state_dim]),
+        text_tokens: rng.normal_t(&[b, 8, cfg.text.hidden_size]),
+        text_emb: rng.normal_t(&[b, cfg.text.hidden_size]),
+        actions: rng.normal_t(&[b, cfg.horizon, cfg.action_dim]),
+        action_mask: Tensor::ones((b, cfg.horizon), DType::F32, &CPU).expect("mask"),
+        traj: (rng.normal_t(&[b, v, cfg.k, 9]) * 0.5).expect("traj"),
+        traj_valid: Tensor::ones((b, v, cfg.k), DType::F32, &CPU).expect("valid"),
     }
 }
 
@@ -286,14 +257,14 @@ fn model_flow_loss_uses_the_training_pair() {
     let cfg = FramConfig::tiny(Variant::Fram);
     let (m, _vm) = build(&cfg, 11);
     let mut rng = Rng(4);
-    let i = Inputs::random(&cfg, 3, &mut rng);
+    let i = random_inputs(&cfg, 3, &mut rng);
     let a0 = rng.normal_t(&[3, cfg.horizon, cfg.action_dim]);
     let tau = Tensor::new(&[0.2f32, 0.5, 0.9], &CPU).expect("τ");
     let flow = FlowNoise { a0: &a0, tau: &tau };
     let l = m
         .loss(
             &i.obs(),
-            &i.targets(&i.actions),
+            &i.targets(),
             &flow,
             &LossWeights::default(),
             false,
@@ -302,7 +273,7 @@ fn model_flow_loss_uses_the_training_pair() {
     let cond = m.encode(&i.obs(), false).expect("encode");
     let (a_tau, target) = flow_interpolation(&a0, &i.actions, &tau).expect("pair");
     let v = m.velocity(&cond, &a_tau, &tau).expect("v");
-    let want = scalar(&masked_mse(&v, &target, &i.mask).expect("mse"));
+    let want = scalar(&masked_mse(&v, &target, &i.action_mask).expect("mse"));
     let got = scalar(&l.fm);
     assert!(
         (got - want).abs() <= 1e-6 * want.abs().max(1.0),
@@ -329,7 +300,7 @@ fn overfit_two_samples_sampled_chunks_match_targets() {
     let (m, vm) = build(&cfg, 5);
     let mut rng = Rng(5);
     let (h, d) = (cfg.horizon, cfg.action_dim);
-    let mut base = Inputs::random(&cfg, 2, &mut rng);
+    let mut base = random_inputs(&cfg, 2, &mut rng);
     let targets: Vec<f32> = (0..2 * h * d)
         .map(|n| {
             let (b, t, j) = (n / (h * d), (n / d) % h, n % d);
@@ -415,11 +386,11 @@ fn padded_steps_do_not_change_the_action_losses() {
     let (m, _vm) = build(&cfg, 13);
     let mut rng = Rng(6);
     let (b, h, d) = (2, cfg.horizon, cfg.action_dim);
-    let mut i = Inputs::random(&cfg, b, &mut rng);
+    let mut i = random_inputs(&cfg, b, &mut rng);
     let pad_from = h - 5; // sample 0 ends 5 steps early
     let mut mask = vec![1f32; b * h];
     mask[pad_from..h].fill(0.0);
-    i.mask = Tensor::from_vec(mask, (b, h), &CPU).expect("mask");
+    i.action_mask = Tensor::from_vec(mask, (b, h), &CPU).expect("mask");
     let a0 = rng.normal_t(&[b, h, d]);
     let taus = [0.35f32, 0.7];
     let tau = Tensor::new(&taus, &CPU).expect("τ");
@@ -427,7 +398,16 @@ fn padded_steps_do_not_change_the_action_losses() {
     let losses = |a1: &Tensor, a0: &Tensor| -> (f32, f32) {
         let flow = FlowNoise { a0, tau: &tau };
         let l = m
-            .loss(&i.obs(), &i.targets(a1), &flow, &w, false)
+            .loss(
+                &i.obs(),
+                &Targets {
+                    actions: a1,
+                    ..i.targets()
+                },
+                &flow,
+                &w,
+                false,
+            )
             .expect("loss");
         (scalar(&l.fm), scalar(&l.bc))
     };
@@ -491,8 +471,8 @@ fn local_features_read_at_the_predicted_coordinates() {
     let (m, _vm) = build(&cfg, 17);
     let mut rng = Rng(7);
     let b = 2;
-    let i = Inputs::random(&cfg, b, &mut rng);
-    let (f, fh, fw) = m.feature_maps(&i.images, &i.emb, false).expect("F");
+    let i = random_inputs(&cfg, b, &mut rng);
+    let (f, fh, fw) = m.feature_maps(&i.images, &i.text_emb, false).expect("F");
     let v = cfg.views.len();
     let f = f.reshape((b, v, fh * fw, cfg.d_v)).expect("views");
     let view = |k: usize| f.narrow(1, k, 1).expect("view").squeeze(1).expect("sq");
@@ -550,9 +530,9 @@ fn film_conditions_the_feature_maps_on_the_language_embedding() {
     let (m, vm) = build(&cfg, 19);
     let mut rng = Rng(8);
     let b = 2;
-    let i = Inputs::random(&cfg, b, &mut rng);
+    let i = random_inputs(&cfg, b, &mut rng);
     let e2 = rng.normal_t(&[b, cfg.text.hidden_size]);
-    let (f1, fh, fw) = m.feature_maps(&i.images, &i.emb, false).expect("F");
+    let (f1, fh, fw) = m.feature_maps(&i.images, &i.text_emb, false).expect("F");
     let (f2, _, _) = m.feature_maps(&i.images, &e2, false).expect("F");
     let v = cfg.views.len();
     assert_eq!(f1.dims(), &[b * v, fh * fw, cfg.d_v]);
@@ -562,7 +542,7 @@ fn film_conditions_the_feature_maps_on_the_language_embedding() {
     // batch norms use running statistics, so samples do not interact).
     let one = |t: &Tensor| t.narrow(0, 1, 1).expect("sample 1");
     let (alone, _, _) = m
-        .feature_maps(&one(&i.images), &one(&i.emb), false)
+        .feature_maps(&one(&i.images), &one(&i.text_emb), false)
         .expect("F");
     let in_batch = f1.narrow(0, v, v).expect("rows");
     // To f32 rounding relative to the maps' size: a single sample's few rows take the
@@ -584,7 +564,7 @@ fn film_conditions_the_feature_maps_on_the_language_embedding() {
         }
         assert_eq!(zeroed, 2, "the FiLM generator is one linear layer");
     }
-    let (g1, _, _) = m.feature_maps(&i.images, &i.emb, false).expect("F");
+    let (g1, _, _) = m.feature_maps(&i.images, &i.text_emb, false).expect("F");
     let (g2, _, _) = m.feature_maps(&i.images, &e2, false).expect("F");
     assert_eq!(flat(&g1), flat(&g2), "γ = β = 0: e_ℓ must not matter");
     let scale = scalar(&g1.abs().expect("abs").max_all().expect("max"));

@@ -3,7 +3,9 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
-use fram::model::{checkpoint, euler_integrate, is_buffer, Fram, FramConfig, LossWeights, Variant};
+use fram::model::{
+    checkpoint, euler_integrate, is_buffer, Batch, Fram, FramConfig, LossWeights, Variant,
+};
 use fram::train::device_check::RandomBatch;
 
 mod common;
@@ -18,14 +20,16 @@ fn inputs(cfg: &FramConfig, b: usize, dev: &Device) -> RandomBatch {
     let mut valid = vec![1f32; b * v * cfg.k];
     valid[2] = 0.0;
     RandomBatch {
-        images: Tensor::rand(0f32, 1.0, (b, v, 3, s, s), dev).expect("rand"),
-        state: r(&[b, cfg.state_dim]),
-        text_tokens: r(&[b, 64, cfg.text.hidden_size]),
-        text_emb: r(&[b, cfg.text.hidden_size]),
-        actions: r(&[b, cfg.horizon, cfg.action_dim]),
-        action_mask: Tensor::from_vec(mask, (b, cfg.horizon), dev).expect("mask"),
-        traj: (r(&[b, v, cfg.k, 9]) * 0.5).expect("traj"),
-        traj_valid: Tensor::from_vec(valid, (b, v, cfg.k), dev).expect("valid"),
+        batch: Batch {
+            images: Tensor::rand(0f32, 1.0, (b, v, 3, s, s), dev).expect("rand"),
+            state: r(&[b, cfg.state_dim]),
+            text_tokens: r(&[b, 64, cfg.text.hidden_size]),
+            text_emb: r(&[b, cfg.text.hidden_size]),
+            actions: r(&[b, cfg.horizon, cfg.action_dim]),
+            action_mask: Tensor::from_vec(mask, (b, cfg.horizon), dev).expect("mask"),
+            traj: (r(&[b, v, cfg.k, 9]) * 0.5).expect("traj"),
+            traj_valid: Tensor::from_vec(valid, (b, v, cfg.k), dev).expect("valid"),
+        },
         a0: r(&[b, cfg.horizon, cfg.action_dim]),
         tau: Tensor::rand(0f32, 1.0, b, dev).expect("tau"),
     }

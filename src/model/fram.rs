@@ -44,6 +44,53 @@ pub struct Targets<'a> {
     pub traj_valid: &'a Tensor,
 }
 
+/// An owned batch: the tensors that [`Observation`] and [`Targets`] borrow (shapes as there).
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub images: Tensor,
+    pub state: Tensor,
+    pub text_tokens: Tensor,
+    pub text_emb: Tensor,
+    pub actions: Tensor,
+    pub action_mask: Tensor,
+    pub traj: Tensor,
+    pub traj_valid: Tensor,
+}
+
+impl Batch {
+    /// The same batch on `dev`.
+    pub fn to_device(&self, dev: &Device) -> Result<Self> {
+        Ok(Self {
+            images: self.images.to_device(dev)?,
+            state: self.state.to_device(dev)?,
+            text_tokens: self.text_tokens.to_device(dev)?,
+            text_emb: self.text_emb.to_device(dev)?,
+            actions: self.actions.to_device(dev)?,
+            action_mask: self.action_mask.to_device(dev)?,
+            traj: self.traj.to_device(dev)?,
+            traj_valid: self.traj_valid.to_device(dev)?,
+        })
+    }
+
+    pub fn obs(&self) -> Observation<'_> {
+        Observation {
+            images: &self.images,
+            state: &self.state,
+            text_tokens: &self.text_tokens,
+            text_emb: &self.text_emb,
+        }
+    }
+
+    pub fn targets(&self) -> Targets<'_> {
+        Targets {
+            actions: &self.actions,
+            action_mask: &self.action_mask,
+            traj: &self.traj,
+            traj_valid: &self.traj_valid,
+        }
+    }
+}
+
 /// The flow-matching noise of one batch: A_0 (B, H, d_a) ~ N(0, I) and τ (B,) ~ U(0, 1), passed
 /// in so that runs are reproducible.
 pub struct FlowNoise<'a> {

@@ -28,8 +28,8 @@ pub mod toy_text;
 
 pub use config::{FramConfig, Variant};
 pub use fram::{
-    euler_integrate, Condition, ExpertCache, FlowNoise, Fram, LossWeights, Losses, Observation,
-    Targets,
+    euler_integrate, Batch, Condition, ExpertCache, FlowNoise, Fram, LossWeights, Losses,
+    Observation, Targets,
 };
 
 use candle_core::Var;

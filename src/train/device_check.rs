@@ -23,7 +23,7 @@ use crate::label::job::{self, JobSettings};
 use crate::model::checkpoint::WeightSourceSpec;
 use crate::model::init::seeded_var_builder;
 use crate::model::{
-    trainable_vars, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets,
+    trainable_vars, Batch, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets,
 };
 use crate::train::config::{ConfigFile, Precision};
 use crate::train::run::{run, RunOptions};
@@ -317,14 +317,7 @@ pub fn cuda_libraries() -> Vec<String> {
 /// Random inputs of one batch (text cached), made on the CPU so that every device sees the same
 /// numbers; also the inputs of `benches/model.rs`.
 pub struct RandomBatch {
-    pub images: Tensor,
-    pub state: Tensor,
-    pub text_tokens: Tensor,
-    pub text_emb: Tensor,
-    pub actions: Tensor,
-    pub action_mask: Tensor,
-    pub traj: Tensor,
-    pub traj_valid: Tensor,
+    pub batch: Batch,
     pub a0: Tensor,
     pub tau: Tensor,
 }
@@ -336,14 +329,16 @@ impl RandomBatch {
         let td = cfg.text.hidden_size;
         let t = cfg.text.max_position_embeddings;
         Ok(Self {
-            images: Tensor::rand(0f32, 1.0, (b, v, 3, s, s), dev)?,
-            state: Tensor::randn(0f32, 1.0, (b, cfg.state_dim), dev)?,
-            text_tokens: Tensor::randn(0f32, 1.0, (b, t, td), dev)?,
-            text_emb: Tensor::randn(0f32, 1.0, (b, td), dev)?,
-            actions: Tensor::rand(-1f32, 1.0, (b, h, cfg.action_dim), dev)?,
-            action_mask: Tensor::ones((b, h), DType::F32, dev)?,
-            traj: Tensor::rand(-1f32, 1.0, (b, v, k, FramConfig::POINT_DIM), dev)?,
-            traj_valid: Tensor::ones((b, v, k), DType::F32, dev)?,
+            batch: Batch {
+                images: Tensor::rand(0f32, 1.0, (b, v, 3, s, s), dev)?,
+                state: Tensor::randn(0f32, 1.0, (b, cfg.state_dim), dev)?,
+                text_tokens: Tensor::randn(0f32, 1.0, (b, t, td), dev)?,
+                text_emb: Tensor::randn(0f32, 1.0, (b, td), dev)?,
+                actions: Tensor::rand(-1f32, 1.0, (b, h, cfg.action_dim), dev)?,
+                action_mask: Tensor::ones((b, h), DType::F32, dev)?,
+                traj: Tensor::rand(-1f32, 1.0, (b, v, k, FramConfig::POINT_DIM), dev)?,
+                traj_valid: Tensor::ones((b, v, k), DType::F32, dev)?,
+            },
             a0: Tensor::randn(0f32, 1.0, (b, h, cfg.action_dim), dev)?,
             tau: Tensor::rand(0f32, 1.0, b, dev)?,
         })
@@ -351,35 +346,18 @@ impl RandomBatch {
 
     pub fn to(&self, dev: &Device) -> candle_core::Result<Self> {
         Ok(Self {
-            images: self.images.to_device(dev)?,
-            state: self.state.to_device(dev)?,
-            text_tokens: self.text_tokens.to_device(dev)?,
-            text_emb: self.text_emb.to_device(dev)?,
-            actions: self.actions.to_device(dev)?,
-            action_mask: self.action_mask.to_device(dev)?,
-            traj: self.traj.to_device(dev)?,
-            traj_valid: self.traj_valid.to_device(dev)?,
+            batch: self.batch.to_device(dev)?,
             a0: self.a0.to_device(dev)?,
             tau: self.tau.to_device(dev)?,
         })
     }
 
     pub fn obs(&self) -> Observation<'_> {
-        Observation {
-            images: &self.images,
-            state: &self.state,
-            text_tokens: &self.text_tokens,
-            text_emb: &self.text_emb,
-        }
+        self.batch.obs()
     }
 
     pub fn targets(&self) -> Targets<'_> {
-        Targets {
-            actions: &self.actions,
-            action_mask: &self.action_mask,
-            traj: &self.traj,
-            traj_valid: &self.traj_valid,
-        }
+        self.batch.targets()
     }
 
     pub fn noise(&self) -> FlowNoise<'_> {

@@ -28,7 +28,7 @@ use crate::data::batch::BatchData;
 use crate::data::dataset::{Dataset, DatasetError, Expect, SampleRef};
 use crate::model::checkpoint::{self, CheckpointMeta};
 use crate::model::siglip_text::TextEncoder;
-use crate::model::{trainable_vars, FlowNoise, Fram, LossWeights, Observation, Targets};
+use crate::model::{trainable_vars, Batch, FlowNoise, Fram, LossWeights};
 use crate::policy::{build_from_file, PolicyError};
 use crate::train::config::ConfigFile;
 use crate::train::optim::{Adam, AdamConfig, Ema};
@@ -116,57 +116,26 @@ pub fn install_signal_flag() -> Result<Arc<AtomicBool>, TrainError> {
     Ok(flag)
 }
 
-struct Tensors {
-    images: Tensor,
-    state: Tensor,
-    actions: Tensor,
-    mask: Tensor,
-    traj: Tensor,
-    valid: Tensor,
-    tokens: Tensor,
-    emb: Tensor,
-}
-
-impl Tensors {
-    fn obs(&self) -> Observation<'_> {
-        Observation {
-            images: &self.images,
-            state: &self.state,
-            text_tokens: &self.tokens,
-            text_emb: &self.emb,
-        }
-    }
-
-    fn targets(&self) -> Targets<'_> {
-        Targets {
-            actions: &self.actions,
-            action_mask: &self.mask,
-            traj: &self.traj,
-            traj_valid: &self.valid,
-        }
-    }
-}
-
 fn to_tensors(
     b: &BatchData,
     instr: &[&str],
     text: &TextEncoder,
     dev: &Device,
-) -> Result<Tensors, TrainError> {
+) -> Result<Batch, TrainError> {
     let n = b.batch;
     let t = |v: &[f32], s: &[usize]| Tensor::from_vec(v.to_vec(), s, dev);
     let (tokens, emb) = text
         .encode(instr)
         .map_err(|e| TrainError::Invalid(format!("text encoder: {e}")))?;
-    Ok(Tensors {
+    Ok(Batch {
         images: t(&b.images, &[n, b.views, 3, b.size, b.size])?,
         state: t(&b.state, &[n, b.state.len() / n.max(1)])?,
         actions: t(&b.actions, &[n, b.horizon, b.action_dim])?,
-        mask: t(&b.action_mask, &[n, b.horizon])?,
+        action_mask: t(&b.action_mask, &[n, b.horizon])?,
         traj: t(&b.traj, &[n, b.views, b.k, 9])?,
-        valid: t(&b.traj_valid, &[n, b.views, b.k])?,
-        tokens,
-        emb,
+        traj_valid: t(&b.traj_valid, &[n, b.views, b.k])?,
+        text_tokens: tokens,
+        text_emb: emb,
     })
 }
 
@@ -888,7 +857,7 @@ fn validation(
             let half = cfg.model.image_size as f64 / 2.0;
             let d = (z.narrow(3, 0, 2)? - x.traj.narrow(3, 0, 2)?)?;
             let dist = d.sqr()?.sum_keepdim(3)?.sqrt()?.squeeze(3)?; // (B, V, K) normalised
-            let m = &x.valid;
+            let m = &x.traj_valid;
             px += scalar(&(dist * m)?.sum_all()?)? * half;
             px_n += scalar(&m.sum_all()?)?;
         }
