@@ -285,10 +285,12 @@ impl Adam {
         if ema.is_swapped() {
             bail!("optim: EMA update while the EMA weights are swapped in");
         }
-        ema.match_vars(vars)?;
+        // Checked before the step, so that a mismatch changes nothing; the indices serve the
+        // update of the vars the fused step did not reach.
+        let idx = ema.match_vars(vars)?;
         let (stats, done) = self.step_inner(grads, clip, Some(ema))?;
         if stats.grad_norm.is_finite() {
-            ema.update_except(vars, &done)?;
+            ema.update_except(vars, idx, &done)?;
         }
         Ok(stats)
     }
@@ -649,16 +651,21 @@ impl Ema {
     /// shadow ← d·shadow + (1−d)·θ for every var (matched by name; the same set of
     /// names as at construction). Errors while swapped.
     pub fn update(&mut self, vars: &[(String, Var)]) -> Result<()> {
-        self.update_except(vars, &HashSet::new())
+        let idx = self.match_vars(vars)?;
+        self.update_except(vars, idx, &HashSet::new())
     }
 
     /// [`Ema::update`] of the vars not named in `done` (whose shadows the optimiser's fused
-    /// step already updated); `vars` is checked in full.
-    fn update_except(&mut self, vars: &[(String, Var)], done: &HashSet<String>) -> Result<()> {
+    /// step already updated); `idx` is [`Ema::match_vars`] of `vars`, which checks them in full.
+    fn update_except(
+        &mut self,
+        vars: &[(String, Var)],
+        idx: Vec<usize>,
+        done: &HashSet<String>,
+    ) -> Result<()> {
         if self.is_swapped() {
             bail!("optim: EMA update while the EMA weights are swapped in");
         }
-        let idx = self.match_vars(vars)?;
         let d = self.decay;
         for ((name, var), i) in vars.iter().zip(idx) {
             if done.contains(name) {
