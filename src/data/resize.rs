@@ -179,13 +179,14 @@ fn crop_resize<const AVX: bool>(
     let row_len = side as usize * 3;
     let col0 = x0 as usize * 3;
     let n = size as usize;
-    let (vt, ht) = (taps(side, size), taps(side, size));
+    // The crop is square: the same taps serve both passes.
+    let tp = taps(side, size);
     let mut out = vec![0u8; n * n * 3];
     // The buffers are taken out of the thread-local and put back afterwards: a closure passed
     // to `LocalKey::with` would be compiled without the caller's AVX2 target feature.
     let mut scratch = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
     let [rows, cols, acc, out_t, out_f] = &mut scratch;
-    for (strip, out_rows) in vt.chunks(STRIP).zip(out.chunks_mut(STRIP * n * 3)) {
+    for (strip, out_rows) in tp.chunks(STRIP).zip(out.chunks_mut(STRIP * n * 3)) {
         let m = strip.len();
         rows.resize(m * row_len, 0.0);
         cols.resize(row_len * m, 0.0);
@@ -202,7 +203,7 @@ fn crop_resize<const AVX: bool>(
             );
         }
         transpose::<AVX>(rows, m, row_len, cols);
-        for (j, t) in ht.iter().enumerate() {
+        for (j, t) in tp.iter().enumerate() {
             for c in 0..3 {
                 for (i, &wt) in t.weights.iter().enumerate() {
                     let col = &cols[((t.first + i) * 3 + c) * m..][..m];

@@ -38,18 +38,24 @@ fn field<T>(r: Result<T, super::cdr::ValueError>, name: &str) -> Result<T, Image
     })
 }
 
-/// A `CompressedImage` message to RGB.
-pub fn decode_compressed(msg: &Value) -> Result<RgbImage, ImageError> {
-    let format = field(msg.str_at("format"), "format")?.to_owned();
-    let data = field(msg.bytes_at("data"), "data")?;
-    let img = image::load_from_memory(data).map_err(|source| ImageError::Decode {
+/// For `map_err`: a decoder error of an image in `format` (the message's field, which may be
+/// empty).
+fn decode_error(format: &str) -> impl Fn(image::ImageError) -> ImageError + '_ {
+    move |source| ImageError::Decode {
         format: if format.is_empty() {
             "compressed".into()
         } else {
-            format
+            format.to_owned()
         },
         source,
-    })?;
+    }
+}
+
+/// A `CompressedImage` message to RGB.
+pub fn decode_compressed(msg: &Value) -> Result<RgbImage, ImageError> {
+    let format = field(msg.str_at("format"), "format")?;
+    let data = field(msg.bytes_at("data"), "data")?;
+    let img = image::load_from_memory(data).map_err(decode_error(format))?;
     // No copy when the decoder gave RGB already (JPEG does); a conversion otherwise.
     Ok(img.into_rgb8())
 }
@@ -71,16 +77,9 @@ pub fn decode_compressed_with<R>(
     if image::guess_format(data).ok() != Some(image::ImageFormat::Jpeg) {
         return decode_compressed(msg).map(|img| use_image(&img));
     }
-    let failed = |source| ImageError::Decode {
-        format: if format.is_empty() {
-            "compressed".into()
-        } else {
-            format.to_owned()
-        },
-        source,
-    };
+    let failed = decode_error(format);
     let decoder =
-        image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(data)).map_err(failed)?;
+        image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(data)).map_err(&failed)?;
     if decoder.color_type() != image::ColorType::Rgb8 {
         // Greyscale (or CMYK) JPEGs: the general path converts them.
         return decode_compressed(msg).map(|img| use_image(&img));
