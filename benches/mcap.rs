@@ -130,7 +130,7 @@ fn main() {
         )
         .expect("labels");
         times.push(t.elapsed().as_secs_f64());
-        assert_eq!(s.demos, 1);
+        assert_eq!(s.labels.demos, 1);
         let _ = std::fs::remove_dir_all(&out);
     }
     let best = times.iter().cloned().fold(f64::INFINITY, f64::min);

@@ -7,10 +7,11 @@ use std::path::{Path, PathBuf};
 
 use fram::data::cdr::{self, Value};
 use fram::data::labels_file::LabelReader;
-use fram::data::libero::LiberoFile;
 use fram::data::mcap_reader::testing::{ChunkCompression, RecordingWriter, WriterOptions};
 use fram::data::robot_demos;
+use fram::data::robot_demos::RobotDemosFile;
 use fram::data::ros_msg::{schemas, MsgRegistry};
+use fram::data::DemoSource;
 use fram::geometry::camera::{Camera, Lens};
 use fram::geometry::distortion::CameraModel;
 use fram::geometry::Ur5e;
@@ -386,7 +387,7 @@ fn check_against_geometry(out: &Path, stem: &str, layout: &Path) -> (usize, [usi
     assert_eq!(h.views, vec!["left_wrist", "right_wrist"]);
     assert_eq!((h.k, h.h), (16, 16));
     assert_eq!(labels.demo_names(), vec!["demo_0", "demo_1"]);
-    let src = LiberoFile::open(&out.join(format!("{stem}.hdf5"))).expect("demos");
+    let src = RobotDemosFile::open(&out.join(format!("{stem}.hdf5"))).expect("demos");
     assert_eq!(
         src.format().expect("format").as_deref(),
         Some(robot_demos::FORMAT)

@@ -7,7 +7,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use fram::data::labels_file::{staleness, LabelReader};
-use fram::data::libero::LiberoFile;
+use fram::data::open_demo_file;
 use fram::data::recording_layout::Layout;
 use fram::geometry::Validity;
 use fram::ingest::mcap;
@@ -187,12 +187,12 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
         );
         match job::label_file(input, &a.out, &settings, &|| bar.inc(1)) {
             Ok(s) => {
-                demos += s.demos;
-                frames += s.frames;
+                demos += s.labels.demos;
+                frames += s.labels.frames;
                 let valid: Vec<String> = settings
                     .views
                     .iter()
-                    .zip(&s.valid_fraction)
+                    .zip(&s.labels.valid_fraction)
                     .map(|(v, f)| format!("{v} {:.1}% valid", 100.0 * f))
                     .collect();
                 say(
@@ -200,13 +200,13 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
                     format!(
                         "ok    {} → {} ({} demos, {} frames; {})",
                         s.input.display(),
-                        s.output.display(),
-                        s.demos,
-                        s.frames,
+                        s.labels.output.display(),
+                        s.labels.demos,
+                        s.labels.frames,
                         valid.join(", ")
                     ),
                 );
-                say_written(&bar, &s.previews, &s.removed_temporaries);
+                say_written(&bar, &s.labels.previews, &s.labels.removed_temporaries);
             }
             Err(e) => {
                 failed += 1;
@@ -262,11 +262,11 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
             input, &a.layout, &layout, &arms, &a.out, &settings, &progress,
         ) {
             Ok(s) => {
-                demos += s.demos;
-                frames += s.frames;
+                demos += s.labels.demos;
+                frames += s.labels.frames;
                 let valid: Vec<String> = arms
                     .iter()
-                    .zip(&s.valid_fraction)
+                    .zip(&s.labels.valid_fraction)
                     .map(|(arm, f)| format!("{} {:.1}% valid", arm.spec.view, 100.0 * f))
                     .collect();
                 say(
@@ -275,9 +275,9 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
                         "ok    {} → {} + {} ({} demos, {} of {} frames; {}; \"{}\")",
                         s.input.display(),
                         s.demos_file.display(),
-                        s.labels_file.display(),
-                        s.demos,
-                        s.frames,
+                        s.labels.output.display(),
+                        s.labels.demos,
+                        s.labels.frames,
                         s.timeline_frames,
                         valid.join(", "),
                         s.instruction
@@ -295,7 +295,9 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
                 if let Some(t) = &s.truncated {
                     say(&bar, format!("      truncated recording: {t}"));
                 }
-                say_written(&bar, &s.previews, &s.removed_temporaries);
+                let mut removed = s.removed_temporaries.clone();
+                removed.extend(s.labels.removed_temporaries.iter().cloned());
+                say_written(&bar, &s.labels.previews, &removed);
             }
             Err(e) => {
                 failed += 1;
@@ -420,8 +422,8 @@ fn run_inspect(a: InspectArgs) -> Result<ExitCode> {
             source.display()
         );
     }
-    let src = LiberoFile::open(&source)?;
-    let img = preview::render_frame(&src, &labels, &h, a.frame)?;
+    let src = open_demo_file(&source)?;
+    let img = preview::render_frame(src.as_ref(), &labels, &h, a.frame)?;
     fram::viz::save_png(&img, out)?;
     println!("wrote {}", out.display());
     Ok(ExitCode::SUCCESS)

@@ -2,8 +2,9 @@
 //! train/validation split by episode per task (per demo file); a seeded epoch order; and batches
 //! assembled in parallel with augmentation. Two kinds of demo file are read: LIBERO's own (no
 //! `data@format`; 7-D actions, the instruction from the task's BDDL name) and real-robot files of
-//! `fram-label mcap` ([`robot_demos::FORMAT`]; `[T, 7A]` actions, the stored
-//! `language_instruction`). The state (10 per arm) comes from the label file in both cases.
+//! `fram-label mcap` ([`crate::data::robot_demos::FORMAT`]; `[T, 7A]` actions, the stored
+//! `language_instruction`). The state (10 per arm) comes from the label file in both cases, and
+//! both are read through [`DemoSource`].
 //! Actions and labels are held in memory (~1.3 kB a frame for LIBERO); pixels are read on demand,
 //! one frame at a time, so the data need not fit in memory.
 use std::path::{Path, PathBuf};
@@ -12,11 +13,10 @@ use rayon::prelude::*;
 
 use crate::data::augment::{self, AugmentConfig};
 use crate::data::batch::{action_chunk, image_to_chw, BatchData};
+use crate::data::demo_source::{open_demo_file, DemoActions, DemoSource};
 use crate::data::files::{combine_hashes, output_path};
 use crate::data::labels_file::{staleness, DemoLabels, LabelReader};
-use crate::data::libero::{DataError, LiberoFile, ObsAlignment};
-use crate::data::robot_demos;
-use crate::data::task;
+use crate::data::libero::DataError;
 use crate::geometry::layout::POINT_DIM;
 use crate::model::normalize::Normalization;
 use crate::util::rng::SplitMix64;
@@ -37,74 +37,6 @@ pub enum DatasetError {
     Invalid(String),
 }
 
-/// The kinds of demo file the trainer reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kind {
-    /// LIBERO's own files (no `data@format`).
-    Libero,
-    /// [`robot_demos::FORMAT`] files written by `fram-label mcap`.
-    Robot,
-}
-
-impl Kind {
-    /// The kind of an open demo file, from its `data@format`.
-    fn of(file: &LiberoFile, path: &Path) -> Result<Self, DatasetError> {
-        match file.format()? {
-            None => Ok(Kind::Libero),
-            Some(f) if f == robot_demos::FORMAT => Ok(Kind::Robot),
-            Some(f) => Err(DatasetError::Invalid(format!(
-                "{}: unknown demo file format {f:?} (data@format); the trainer reads LIBERO files (no format) and {:?}",
-                path.display(),
-                robot_demos::FORMAT
-            ))),
-        }
-    }
-
-    /// The command that makes the labels of `path` afresh (into `dir`).
-    fn rerun(self, path: &Path, dir: &Path) -> String {
-        match self {
-            Kind::Libero => format!(
-                "`fram-label libero {} --out {}`",
-                path.display(),
-                dir.display()
-            ),
-            Kind::Robot => "`fram-label mcap` on the recording it came from".to_string(),
-        }
-    }
-
-    /// Demo `n`'s flat actions, their width, its pose hash, and the offset of its first action
-    /// relative to its observations.
-    fn actions(
-        self,
-        file: &LiberoFile,
-        n: &str,
-    ) -> Result<(Vec<f64>, usize, u64, usize), DatasetError> {
-        match self {
-            Kind::Libero => {
-                let poses = file.read_poses(n)?;
-                let actions: Vec<f64> = poses.actions.iter().flatten().copied().collect();
-                let offset = match file.obs_alignment(n)? {
-                    ObsAlignment::BeforeAction => 0,
-                    ObsAlignment::AfterAction => 1,
-                };
-                Ok((actions, 7, poses.pose_hash(), offset))
-            }
-            Kind::Robot => {
-                let (a, c, h) = robot_demos::read_actions(file, n)?;
-                Ok((a, c, h, 0))
-            }
-        }
-    }
-
-    /// The file's language instruction.
-    fn instruction(self, file: &LiberoFile) -> Result<String, DatasetError> {
-        Ok(match self {
-            Kind::Libero => task::instruction(file)?,
-            Kind::Robot => file.language_instruction()?,
-        })
-    }
-}
-
 /// One demo file with its label file (in `labels_dir`, else beside it), every check of
 /// [`Dataset::open`] applied.
 fn open_source(
@@ -113,13 +45,15 @@ fn open_source(
     expect: &Expect,
     val_per_task: usize,
 ) -> Result<Source, DatasetError> {
-    let file = LiberoFile::open(path)?;
-    let kind = Kind::of(&file, path)?;
+    let file = open_demo_file(path).map_err(|e| match e {
+        DataError::UnknownFormat { .. } => DatasetError::Invalid(e.to_string()),
+        e => e.into(),
+    })?;
     let dir = labels_dir
         .map(Path::to_path_buf)
         .unwrap_or_else(|| path.parent().unwrap_or(Path::new(".")).to_path_buf());
     let lpath = output_path(&dir, path);
-    let rerun = kind.rerun(path, &dir);
+    let rerun = file.relabel_hint(&dir);
     let stale = |reason: String| DatasetError::Stale {
         labels: lpath.display().to_string(),
         reason,
@@ -153,7 +87,12 @@ fn open_source(
     let mut demos = Vec::with_capacity(names.len());
     let mut hashes = Vec::with_capacity(names.len());
     for n in &names {
-        let (actions, cols, hash, action_offset) = kind.actions(&file, n)?;
+        let DemoActions {
+            actions,
+            width: cols,
+            pose_hash: hash,
+            offset: action_offset,
+        } = file.actions(n)?;
         let frames = actions.len() / cols;
         if cols != expect.action_dim || frames == 0 {
             return Err(DatasetError::Invalid(format!(
@@ -192,7 +131,7 @@ fn open_source(
         return Err(stale(reason));
     }
     Ok(Source {
-        instruction: kind.instruction(&file)?,
+        instruction: file.instruction()?,
         file,
         demos,
     })
@@ -212,7 +151,7 @@ struct Demo {
 }
 
 struct Source {
-    file: LiberoFile,
+    file: Box<dyn DemoSource>,
     instruction: String,
     demos: Vec<Demo>,
 }
@@ -537,12 +476,12 @@ mod tests {
     /// Labels of `demos` (`out/rec.labels.hdf5`) with a `width`-D state and the given pose hash
     /// (the demo file's own where `None`).
     fn robot_labels(demos: &Path, out: &Path, width: usize, hash: Option<u64>) {
-        let file = LiberoFile::open(demos).unwrap();
+        let file = crate::data::robot_demos::RobotDemosFile::open(demos).unwrap();
         let names = file.demo_names();
         let hash = hash.unwrap_or_else(|| {
             let hashes: Vec<u64> = names
                 .iter()
-                .map(|n| robot_demos::read_actions(&file, n).unwrap().2)
+                .map(|n| file.actions(n).unwrap().pose_hash)
                 .collect();
             combine_hashes(&hashes)
         });
@@ -566,7 +505,7 @@ mod tests {
         };
         let mut w = LabelWriter::create(&output_path(out, demos), &header).unwrap();
         for (d, n) in names.iter().enumerate() {
-            let t = file.read_matrix(n, "actions").unwrap().0.len() / 14;
+            let t = file.actions(n).unwrap().actions.len() / 14;
             let view = |v: usize| ViewLabels {
                 points: (0..t * K * 9)
                     .map(|i| (i + 100 * v) as f32 * 0.01)

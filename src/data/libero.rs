@@ -96,6 +96,22 @@ pub enum DataError {
         path: String,
         message: String,
     },
+    /// A demo file of another kind opened as a LIBERO file (or as a robot demo file).
+    #[error("{file}: a {format} file, not {expected}; {hint}")]
+    OtherKind {
+        file: String,
+        /// Its `data@format` (`"LIBERO"` for none).
+        format: String,
+        expected: &'static str,
+        hint: &'static str,
+    },
+    /// A `data@format` no reader of this crate knows.
+    #[error("{file}: unknown demo file format {format:?} (data@format); {known}")]
+    UnknownFormat {
+        file: String,
+        format: String,
+        known: String,
+    },
     /// The HDF5 library failed on an object that exists and looked valid.
     #[error("{file}: {path}: HDF5 error: {source}")]
     Hdf5 {
@@ -536,8 +552,26 @@ pub struct RawImages {
 }
 
 impl LiberoFile {
-    /// Opens `path` read-only and checks that it has a `data` group; lists its `demo_*` groups.
+    /// Opens LIBERO demo file `path` read-only, checks that it has a `data` group and lists its
+    /// `demo_*` groups. A file with a `data@format` (a robot demo file of `fram-label mcap`) is
+    /// refused: [`crate::data::open_demo_file`] opens either kind.
     pub fn open(path: &Path) -> Result<Self, DataError> {
+        let file = Self::open_any(path)?;
+        match file.format()? {
+            None => Ok(file),
+            Some(format) => Err(DataError::OtherKind {
+                file: file.ctx.file.clone(),
+                format,
+                expected: "a LIBERO demo file",
+                hint: "`fram-label mcap` writes its labels with it",
+            }),
+        }
+    }
+
+    /// Opens any HDF5 file of LIBERO's layout (a `data` group of `demo_*` groups), whatever its
+    /// `data@format`: the reader under [`LiberoFile`] and
+    /// [`RobotDemosFile`](crate::data::robot_demos::RobotDemosFile).
+    pub(crate) fn open_any(path: &Path) -> Result<Self, DataError> {
         let ctx = Ctx::new(path);
         let mut builder = hdf5::File::with_options();
         builder.with_fapl(|p| p.chunk_cache(CHUNK_CACHE_SLOTS, CHUNK_CACHE_BYTES, 0.75));

@@ -3,6 +3,7 @@ pub mod augment;
 pub mod batch;
 pub mod cdr;
 pub mod dataset;
+pub mod demo_source;
 pub mod files;
 pub mod labels_file;
 pub mod libero;
@@ -17,6 +18,8 @@ pub mod ros_msg;
 pub mod startup;
 pub mod task;
 pub(crate) mod toml_file;
+
+pub use demo_source::{open_demo_file, DemoActions, DemoSource};
 
 /// Turn off HDF5's advisory file locking for this process (unless the user set
 /// `HDF5_USE_FILE_LOCKING` already). Our writers never expose partial files (temporary name +

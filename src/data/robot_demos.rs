@@ -1,6 +1,7 @@
 //! Training data of real-robot recordings (`fram-label mcap`): an HDF5 file in LIBERO's layout,
-//! so the trainer, `fram-label inspect` and [`LiberoFile`](super::libero::LiberoFile) read it
-//! like a LIBERO demo file. One demo per continuous segment of a recording; A arms, each with
+//! written by [`RobotDemosWriter`] and read by [`RobotDemosFile`], the
+//! [`DemoSource`](super::demo_source::DemoSource) that the trainer, the label previews and
+//! `fram-label inspect` take it through. One demo per continuous segment of a recording; A arms, each with
 //! its own wrist view.
 //!
 //! Layout (`format = "fram-robot-demos/1"`):
@@ -21,6 +22,7 @@ use std::path::{Path, PathBuf};
 
 use hdf5::{Dataset, Group};
 
+use super::demo_source::{DemoActions, DemoSource};
 use super::labels_file::{put_attr, put_dataset, put_str, TempH5File};
 use super::libero::{Ctx, DataError, LiberoFile};
 
@@ -88,13 +90,89 @@ pub fn demo_hash(actions: &[f64], joint_states: &[f64]) -> u64 {
     h
 }
 
-/// A stored demo's `actions` (flat, row-major) with their width, and its per-demo hash
-/// ([`demo_hash`] of `actions` and `obs/joint_states`); each dataset is read once.
-pub fn read_actions(file: &LiberoFile, demo: &str) -> Result<(Vec<f64>, usize, u64), DataError> {
-    let (a, cols) = file.read_matrix(demo, "actions")?;
-    let (j, _) = file.read_matrix(demo, "obs/joint_states")?;
-    let hash = demo_hash(&a, &j);
-    Ok((a, cols, hash))
+/// A robot demo file opened for reading.
+#[derive(Debug)]
+pub struct RobotDemosFile {
+    /// The HDF5 reader of LIBERO's layout, which this file shares.
+    file: LiberoFile,
+}
+
+impl RobotDemosFile {
+    /// Opens robot demo file `path` read-only; a file of another `data@format` (or none: a
+    /// LIBERO file) is refused.
+    pub fn open(path: &Path) -> Result<Self, DataError> {
+        let file = LiberoFile::open_any(path)?;
+        match file.format()? {
+            Some(f) if f == FORMAT => Ok(Self { file }),
+            other => Err(DataError::OtherKind {
+                file: path.display().to_string(),
+                format: other.unwrap_or_else(|| "LIBERO".into()),
+                expected: "a robot demo file (fram-robot-demos/1)",
+                hint: "`fram-label mcap` writes robot demo files from recordings",
+            }),
+        }
+    }
+
+    /// A file [`LiberoFile::open_any`] opened and whose format was checked.
+    pub(crate) fn from_opened(file: LiberoFile) -> Self {
+        Self { file }
+    }
+
+    /// `data@format`, as stored.
+    pub fn format(&self) -> Result<Option<String>, DataError> {
+        self.file.format()
+    }
+
+    /// `language_instruction` of `data@problem_info`.
+    pub fn language_instruction(&self) -> Result<String, DataError> {
+        self.file.language_instruction()
+    }
+
+    /// A 2-D float dataset `data/<demo>/<name>` (`actions`, `obs/joint_states`, …) as f64,
+    /// row-major, with its column count.
+    pub fn read_matrix(&self, demo: &str, name: &str) -> Result<(Vec<f64>, usize), DataError> {
+        self.file.read_matrix(demo, name)
+    }
+}
+
+impl DemoSource for RobotDemosFile {
+    fn path(&self) -> &Path {
+        self.file.path()
+    }
+
+    fn demo_names(&self) -> Vec<String> {
+        self.file.demo_names()
+    }
+
+    /// `language_instruction` of `data@problem_info`.
+    fn instruction(&self) -> Result<String, DataError> {
+        self.language_instruction()
+    }
+
+    /// `actions` (`7A` wide) and the per-demo hash ([`demo_hash`] of `actions` and
+    /// `obs/joint_states`); each dataset is read once. Observations precede their actions.
+    fn actions(&self, demo: &str) -> Result<DemoActions, DataError> {
+        let (actions, width) = self.file.read_matrix(demo, "actions")?;
+        let (j, _) = self.file.read_matrix(demo, "obs/joint_states")?;
+        Ok(DemoActions {
+            pose_hash: demo_hash(&actions, &j),
+            actions,
+            width,
+            offset: 0,
+        })
+    }
+
+    fn image_size(&self, demo: &str, view: &str) -> Result<(usize, usize), DataError> {
+        self.file.image_size(demo, view)
+    }
+
+    fn read_frame(&self, demo: &str, view: &str, t: usize) -> Result<image::RgbImage, DataError> {
+        self.file.read_frame(demo, view, t)
+    }
+
+    fn relabel_hint(&self, _labels_dir: &Path) -> String {
+        "`fram-label mcap` on the recording it came from".to_string()
+    }
 }
 
 /// The file-level `data` attributes.

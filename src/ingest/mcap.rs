@@ -21,11 +21,11 @@ use rayon::prelude::*;
 use crate::data::cdr::Value;
 use crate::data::files::{check_collisions_by, collect_files, combine_hashes, output_path};
 use crate::data::labels_file::DemoLabels;
-use crate::data::libero::{DataError, LiberoFile};
+use crate::data::libero::DataError;
 use crate::data::mcap_reader::{McapError, Message, ReadReport, Recording, Truncation};
 use crate::data::recording_layout::{Arm, GripperType, Layout, Resample};
 use crate::data::robot_demos::{
-    self, compress_frame, CompressedFrame, FileInfo, RobotDemo, RobotDemosWriter,
+    self, compress_frame, CompressedFrame, FileInfo, RobotDemo, RobotDemosFile, RobotDemosWriter,
 };
 use crate::data::ros_image;
 use crate::data::ros_msg::normalize_type_name;
@@ -34,7 +34,7 @@ use crate::geometry::distortion::CameraModel;
 use crate::geometry::ur5e::UR_JOINTS;
 use crate::geometry::Ur5e;
 use crate::ingest::ur_track::{self, held, joints_at, nearest_at, pose_at, segments, Pick};
-use crate::label::job::{label_header, valid_fractions, write_label_file, JobError, Written};
+use crate::label::job::{label_header, write_label_file, JobError, LabelledFile};
 use crate::label::{label_demo, LabelConfig, LabelError, Scene, ViewCamera, ViewMount};
 
 /// What can go wrong turning one recording into training data.
@@ -108,19 +108,15 @@ pub struct Dropped {
 pub struct McapSummary {
     pub input: PathBuf,
     pub demos_file: PathBuf,
-    pub labels_file: PathBuf,
     pub instruction: String,
     /// Frames of the timeline camera.
     pub timeline_frames: usize,
-    pub demos: usize,
-    pub frames: usize,
     pub dropped: Vec<Dropped>,
     /// The damaged or cut-off tail that was left out, if any.
     pub truncated: Option<Truncation>,
-    /// Fraction of valid label points per view (arm order).
-    pub valid_fraction: Vec<f64>,
-    pub previews: Vec<PathBuf>,
-    /// Temporaries of the two outputs that killed runs had left, removed.
+    /// The label file (views in arm order).
+    pub labels: LabelledFile,
+    /// Temporaries of the demo file that killed runs had left, removed.
     pub removed_temporaries: Vec<PathBuf>,
 }
 
@@ -819,28 +815,21 @@ pub fn label_recording(
         n_images,
         progress,
     )?;
-    let mut removed_temporaries = w.removed_temporaries().to_vec();
+    let removed_temporaries = w.removed_temporaries().to_vec();
     let demos_path = w.finish()?;
 
     // The label file; if it cannot be written, the demo file goes too (it is useless alone).
     let labels = write_labels(&demos_path, &labels_path, &built, &views, s).inspect_err(|_| {
         let _ = std::fs::remove_file(&demos_path);
     })?;
-    removed_temporaries.extend(labels.removed_temporaries);
-    let frames_total = built.iter().map(|b| b.labels.frames).sum();
-    let valid_fraction = valid_fractions(built.iter().map(|b| &b.labels), views.len());
     Ok(McapSummary {
         input: input.to_path_buf(),
         demos_file: demos_path,
-        labels_file: labels.output,
         instruction,
         timeline_frames: timeline.len(),
-        demos: built.len(),
-        frames: frames_total,
         dropped,
         truncated,
-        valid_fraction,
-        previews: labels.previews,
+        labels,
         removed_temporaries,
     })
 }
@@ -851,13 +840,13 @@ fn write_labels(
     built: &[Built],
     views: &[String],
     s: &McapSettings,
-) -> Result<Written, McapJobError> {
+) -> Result<LabelledFile, McapJobError> {
     let hashes: Vec<u64> = built
         .iter()
         .map(|b| robot_demos::demo_hash(&b.demo.actions, &b.demo.joint_states))
         .collect();
     let header = label_header(demos_path, &s.cfg, views, combine_hashes(&hashes))?;
-    let src = LiberoFile::open(demos_path)?;
+    let src = RobotDemosFile::open(demos_path)?;
     let labelled: Vec<DemoLabels> = built.iter().map(|b| b.labels.clone()).collect();
     Ok(write_label_file(
         labels_path,

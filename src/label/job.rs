@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
+use crate::data::demo_source::DemoSource;
 use crate::data::files::{combine_hashes, output_path, FilesError};
 use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWriter, FORMAT};
 use crate::data::libero::{DataError, DemoPoses, LiberoFile};
@@ -35,8 +36,6 @@ pub enum JobError {
     },
     #[error("{file}: image convention is '{found}', expected 'opengl' (LIBERO) or 'opencv'")]
     Convention { file: String, found: String },
-    #[error("{file}: a {format} file, not a LIBERO demo file; `fram-label mcap` writes its labels with it")]
-    NotLibero { file: String, format: String },
     #[error("{file}: contains no demo_* groups under data/")]
     NoDemos { file: String },
     #[error("{path}: {source}")]
@@ -80,18 +79,11 @@ impl Default for JobSettings {
     }
 }
 
-/// Result of one labelled file.
+/// Result of one labelled LIBERO file.
 #[derive(Debug, Clone)]
 pub struct FileSummary {
     pub input: PathBuf,
-    pub output: PathBuf,
-    pub demos: usize,
-    pub frames: usize,
-    /// Fraction of valid label points per view.
-    pub valid_fraction: Vec<f64>,
-    pub previews: Vec<PathBuf>,
-    /// Temporaries of this output that killed runs had left, removed.
-    pub removed_temporaries: Vec<PathBuf>,
+    pub labels: LabelledFile,
 }
 
 /// The EE track of a LIBERO demo: grip-site positions, hand orientations from `ee_ori`, gripper
@@ -131,13 +123,8 @@ pub fn label_file(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
+    // Refuses robot demo files: `fram-label mcap` labels them as it writes them.
     let src = LiberoFile::open(input)?;
-    if let Some(format) = src.format()? {
-        return Err(JobError::NotLibero {
-            file: file_name,
-            format,
-        });
-    }
     let convention = src.image_convention()?;
     if convention != "opengl" && convention != "opencv" {
         return Err(JobError::Convention {
@@ -184,27 +171,16 @@ pub fn label_file(
     let pose_hash = file_pose_hash(inputs.iter().map(|(p, _)| p));
     let header = label_header(input, &s.cfg, &s.views, pose_hash)?;
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
-    let Written {
-        output,
-        previews,
-        removed_temporaries,
-    } = write_label_file(
+    let labels = write_label_file(
         &output_path(out_dir, input),
         &header,
         &labelled,
         &src,
         s.previews,
     )?;
-    let frames = labelled.iter().map(|d| d.frames).sum();
-    let valid_fraction = valid_fractions(&labelled, s.views.len());
     Ok(FileSummary {
         input: input.to_path_buf(),
-        output,
-        demos: labelled.len(),
-        frames,
-        valid_fraction,
-        previews,
-        removed_temporaries,
+        labels,
     })
 }
 
@@ -240,11 +216,16 @@ pub fn label_header(
     })
 }
 
-/// A label file written by [`write_label_file`].
+/// A label file written by [`write_label_file`]: what both labelling jobs report of it.
 #[derive(Debug, Clone)]
-pub struct Written {
+pub struct LabelledFile {
     /// The label file, in place.
     pub output: PathBuf,
+    pub demos: usize,
+    /// Labelled frames over all demos.
+    pub frames: usize,
+    /// Fraction of valid label points per view, in the header's view order.
+    pub valid_fraction: Vec<f64>,
     pub previews: Vec<PathBuf>,
     /// Temporaries of this output that killed runs had left, removed.
     pub removed_temporaries: Vec<PathBuf>,
@@ -257,9 +238,9 @@ pub fn write_label_file(
     output: &Path,
     header: &LabelHeader,
     labelled: &[DemoLabels],
-    src: &LiberoFile,
+    src: &dyn DemoSource,
     previews: usize,
-) -> Result<Written, JobError> {
+) -> Result<LabelledFile, JobError> {
     let mut w = LabelWriter::create(output, header)?;
     for d in labelled {
         w.write_demo(d)?;
@@ -267,27 +248,24 @@ pub fn write_label_file(
     let out_dir = output.parent().unwrap_or(Path::new("."));
     let previews = preview::write_previews(src, labelled, header, out_dir, previews)?;
     let removed_temporaries = w.removed_temporaries().to_vec();
-    Ok(Written {
+    Ok(LabelledFile {
         output: w.finish()?,
+        demos: labelled.len(),
+        frames: labelled.iter().map(|d| d.frames).sum(),
+        valid_fraction: valid_fractions(labelled, header.views.len()),
         previews,
         removed_temporaries,
     })
 }
 
 /// The fraction of valid label points per view (of `views`) over `labelled`.
-pub fn valid_fractions<'a>(
-    labelled: impl IntoIterator<Item = &'a DemoLabels> + Clone,
-    views: usize,
-) -> Vec<f64> {
+fn valid_fractions(labelled: &[DemoLabels], views: usize) -> Vec<f64> {
     (0..views)
         .map(|v| {
-            let (ok, n) = labelled
-                .clone()
-                .into_iter()
-                .fold((0usize, 0usize), |(ok, n), d| {
-                    let m = &d.views[v].valid;
-                    (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
-                });
+            let (ok, n) = labelled.iter().fold((0usize, 0usize), |(ok, n), d| {
+                let m = &d.views[v].valid;
+                (ok + m.iter().filter(|x| **x == 1).count(), n + m.len())
+            });
             ok as f64 / n.max(1) as f64
         })
         .collect()

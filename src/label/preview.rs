@@ -4,15 +4,15 @@ use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
 
+use crate::data::demo_source::DemoSource;
 use crate::data::labels_file::{DemoLabels, LabelHeader};
-use crate::data::libero::LiberoFile;
 use crate::geometry::layout::POINT_DIM;
 use crate::label::job::JobError;
 use crate::viz::{render_panel, side_by_side, Panel, Style, TrajPoint};
 
 /// Render frame `t` of a labelled demo: one panel per view, side by side.
 pub fn render_frame(
-    src: &LiberoFile,
+    src: &dyn DemoSource,
     labels: &DemoLabels,
     header: &LabelHeader,
     t: usize,
@@ -74,7 +74,7 @@ pub fn preview_frames(labelled: &[DemoLabels], n: usize) -> Vec<(usize, usize)> 
 /// Write `n` preview pictures of a labelled file to `out_dir/previews/<stem>/`. On failure the
 /// pictures already written for this file are removed.
 pub fn write_previews(
-    src: &LiberoFile,
+    src: &dyn DemoSource,
     labelled: &[DemoLabels],
     header: &LabelHeader,
     out_dir: &Path,
