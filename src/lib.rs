@@ -34,3 +34,6 @@ pub mod sim;
 pub mod train;
 pub mod util;
 pub mod viz;
+
+#[cfg(test)]
+pub(crate) mod testutil;

@@ -634,7 +634,7 @@ mod tests {
     use candle_core::{Device, Var};
     use candle_nn::{VarBuilder, VarMap};
 
-    use crate::model::test_util::{dot, narrowed, randn, rel_err, values};
+    use crate::testutil::{check_gradient, dot, narrowed, randn, rel_err, values};
 
     /// A batch norm over `c` channels with the given γ, β and running statistics, and its
     /// variables (`weight`, `bias`, `running_mean`, `running_var`).
@@ -922,36 +922,15 @@ mod tests {
         .unwrap()
         .y;
         let grads = (y * rt).unwrap().sum_all().unwrap().backward().unwrap();
-        let h = 1e-2f32;
-        for (which, name) in ["dx", "dγ", "dβ"].iter().enumerate() {
-            let analytic: Vec<f32> = grads
-                .get(vars[which].as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let flat: Vec<f32> = vars[which]
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            for idx in 0..flat.len() {
-                let eval = |delta: f32| {
-                    let mut v = flat.clone();
-                    v[idx] += delta;
-                    let mut ts = [x.clone(), gamma.clone(), beta.clone()];
-                    ts[which] = Tensor::from_vec(v, ts[which].dims(), &Device::Cpu).unwrap();
-                    loss(&ts)
-                };
-                let numeric = (eval(h) - eval(-h)) / (2.0 * h as f64);
-                let a = analytic[idx] as f64;
-                assert!(
-                    (a - numeric).abs() < 2e-3 * (1.0 + a.abs()),
-                    "{name} [{idx}]: analytic {a} vs numeric {numeric}"
-                );
-            }
+        // f32 values, so a large step (1e-2) and a loose tolerance (2e-3).
+        for (which, name) in ["dx", "dγ", "dβ"].into_iter().enumerate() {
+            let v = &vars[which];
+            let g = grads.get(v).unwrap();
+            check_gradient(name, v, g, 0..v.elem_count(), 1e-2, 2e-3, |t| {
+                let mut ts = [x.clone(), gamma.clone(), beta.clone()];
+                ts[which] = t.clone();
+                loss(&ts)
+            });
         }
     }
 

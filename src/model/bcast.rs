@@ -397,7 +397,7 @@ impl CustomOp1 for Expand {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::{assert_close as close, grads_of, randn};
+    use crate::testutil::{assert_close as close, grads_of, randn};
     use candle_core::backprop::GradStore;
     use candle_core::{Device, Var};
 

@@ -204,7 +204,7 @@ impl ScaleShiftAct {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::{randn, rel_err};
+    use crate::testutil::{randn, rel_err};
     use candle_core::Var;
 
     /// Values and the gradients of x, scale, shift (and skip) of the fused op against candle's

@@ -932,7 +932,7 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    use crate::model::test_util::{dot, grads_of_sq, narrowed, randn, rel_err, values};
+    use crate::testutil::{check_gradient, dot, grads_of_sq, narrowed, randn, rel_err, values};
 
     /// Direct-loop (f64) gradients of `Σ conv2d(x, w) · r` with respect to `x` and `w`.
     fn naive_grads(x: &Tensor, w: &Tensor, r: &Tensor, s: usize, p: usize) -> (Tensor, Tensor) {
@@ -1135,36 +1135,9 @@ mod tests {
         let y = conv2d(xv.as_tensor(), wv.as_tensor(), s, p).unwrap();
         assert_eq!(y.dims(), &[2, 2, 3, 2]);
         let g = (y * rt).unwrap().sum_all().unwrap().backward().unwrap();
-        let h = 0.5f32;
-        for (var, other, is_x) in [(&xv, &w, true), (&wv, &x, false)] {
-            let analytic: Vec<f32> = g
-                .get(var.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let flat: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
-            for idx in 0..flat.len() {
-                let eval = |delta: f32| {
-                    let mut v = flat.clone();
-                    v[idx] += delta;
-                    let t = Tensor::from_vec(v, var.dims(), &Device::Cpu).unwrap();
-                    if is_x {
-                        loss(&t, other)
-                    } else {
-                        loss(other, &t)
-                    }
-                };
-                let numeric = (eval(h) - eval(-h)) / (2.0 * h as f64);
-                let a = analytic[idx] as f64;
-                assert!(
-                    (a - numeric).abs() < 1e-4 * (1.0 + a.abs()),
-                    "{} [{idx}]: analytic {a} vs numeric {numeric}",
-                    if is_x { "dx" } else { "dw" }
-                );
-            }
-        }
+        let (gx, gw) = (g.get(&xv).unwrap(), g.get(&wv).unwrap());
+        check_gradient("dx", &xv, gx, 0..x.elem_count(), 0.5, 1e-4, |t| loss(t, &w));
+        check_gradient("dw", &wv, gw, 0..w.elem_count(), 0.5, 1e-4, |t| loss(&x, t));
     }
 
     #[test]

@@ -451,7 +451,7 @@ pub fn load_text_encoder(source: &WeightSource, device: &Device) -> Result<TextE
 mod tests {
     use super::*;
     use crate::model::siglip_text::tests::{tiny, tiny_model};
-    use crate::model::test_util::max_abs;
+    use crate::testutil::max_abs;
     use candle_core::Tensor;
     use std::collections::HashMap;
 

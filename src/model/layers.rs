@@ -451,11 +451,13 @@ pub fn timestep_embedding(tau: &Tensor, dim: usize, device: &Device) -> Result<T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::{max_abs, max_abs_diff};
+    use crate::testutil::{check_gradient, max_abs, max_abs_diff, values};
+    use crate::util::rng::SplitMix64;
     use candle_nn::VarMap;
 
-    fn lcg_vec(seed: u64, n: usize, lo: f64, hi: f64) -> Vec<f64> {
-        crate::util::rng::SplitMix64::new(seed).uniforms(n, lo, hi)
+    /// `n` uniform values in `[lo, hi)` from the crate RNG seeded with `seed`.
+    fn uniforms(seed: u64, n: usize, lo: f64, hi: f64) -> Vec<f64> {
+        SplitMix64::new(seed).uniforms(n, lo, hi)
     }
 
     fn set_var(vm: &VarMap, name: &str, t: &Tensor) {
@@ -466,36 +468,25 @@ mod tests {
             .unwrap();
     }
 
-    /// Central finite differences (f64) of `loss` at `x` compared with `analytic`.
-    fn check_fd(name: &str, x: &[f64], analytic: &[f64], loss: &dyn Fn(&[f64]) -> f64) {
-        let eps = 1e-6;
-        let mut nonzero = 0;
-        for i in 0..x.len() {
-            let (mut p, mut m) = (x.to_vec(), x.to_vec());
-            p[i] += eps;
-            m[i] -= eps;
-            let num = (loss(&p) - loss(&m)) / (2.0 * eps);
-            let tol = 1e-5 + 1e-5 * num.abs();
-            assert!(
-                (num - analytic[i]).abs() < tol,
-                "{name}[{i}]: numeric {num}, analytic {}",
-                analytic[i]
-            );
-            if num.abs() > 1e-4 {
-                nonzero += 1;
-            }
-        }
-        assert!(nonzero > 0, "{name}: all gradients zero");
+    /// Central finite differences (f64, eps 1e-6, tolerance 1e-5) of `loss` at every element
+    /// of `x` against `analytic`, not all of them zero.
+    #[track_caller]
+    fn check_fd(name: &str, x: &Tensor, analytic: &Tensor, loss: impl Fn(&Tensor) -> f64) {
+        let numeric = check_gradient(name, x, analytic, 0..x.elem_count(), 1e-6, 1e-5, loss);
+        assert!(
+            numeric.iter().any(|v| v.abs() > 1e-4),
+            "{name}: all gradients zero"
+        );
     }
 
     #[test]
     fn layer_norm_value_and_gradients() {
         let dev = Device::Cpu;
         let (rows, dim) = (3usize, 5usize);
-        let xv = lcg_vec(1, rows * dim, -2.0, 2.0);
-        let wv = lcg_vec(2, dim, 0.5, 1.5);
-        let bv = lcg_vec(3, dim, -0.5, 0.5);
-        let rv = lcg_vec(4, rows * dim, -1.0, 1.0);
+        let xv = uniforms(1, rows * dim, -2.0, 2.0);
+        let wv = uniforms(2, dim, 0.5, 1.5);
+        let bv = uniforms(3, dim, -0.5, 0.5);
+        let rv = uniforms(4, rows * dim, -1.0, 1.0);
         let eps = 1e-5;
         let vm = VarMap::new();
         let ln = LayerNorm::new(dim, eps, VarBuilder::from_varmap(&vm, DType::F64, &dev)).unwrap();
@@ -528,15 +519,7 @@ mod tests {
         // Gradients of L = Σ y ⊙ R against finite differences of the manual computation.
         let r = Tensor::from_vec(rv.clone(), (rows, dim), &dev).unwrap();
         let grads = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let get = |t: &Tensor| -> Vec<f64> {
-            grads
-                .get(t)
-                .expect("missing gradient")
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap()
-        };
+        let get = |t: &Tensor| grads.get(t).expect("missing gradient");
         let loss = |xv: &[f64], wv: &[f64], bv: &[f64]| -> f64 {
             manual(xv, wv, bv)
                 .iter()
@@ -548,15 +531,15 @@ mod tests {
         let w_t = data["weight"].as_tensor().clone();
         let b_t = data["bias"].as_tensor().clone();
         drop(data);
-        check_fd("dx", &xv, &get(x.as_tensor()), &|p| loss(p, &wv, &bv));
-        check_fd("dweight", &wv, &get(&w_t), &|p| loss(&xv, p, &bv));
-        check_fd("dbias", &bv, &get(&b_t), &|p| loss(&xv, &wv, p));
+        check_fd("dx", &x, get(&x), |p| loss(&values(p), &wv, &bv));
+        check_fd("dweight", &w_t, get(&w_t), |p| loss(&xv, &values(p), &bv));
+        check_fd("dbias", &b_t, get(&b_t), |p| loss(&xv, &wv, &values(p)));
     }
 
     #[test]
     fn softmax_matches_candle_and_has_gradients() {
         let dev = Device::Cpu;
-        let xv = lcg_vec(5, 2 * 3 * 7, -4.0, 4.0);
+        let xv = uniforms(5, 2 * 3 * 7, -4.0, 4.0);
         let x32 = Tensor::from_vec(xv.clone(), (2, 3, 7), &dev)
             .unwrap()
             .to_dtype(DType::F32)
@@ -566,11 +549,10 @@ mod tests {
         assert!(max_abs_diff(&ours, &reference) < 1e-6);
 
         // Gradient against finite differences (f64).
-        let rv = lcg_vec(6, 2 * 3 * 7, -1.0, 1.0);
+        let rv = uniforms(6, 2 * 3 * 7, -1.0, 1.0);
         let r = Tensor::from_vec(rv, (2, 3, 7), &dev).unwrap();
-        let loss = |p: &[f64]| -> f64 {
-            let t = Tensor::from_vec(p.to_vec(), (2, 3, 7), &dev).unwrap();
-            (softmax_last_dim(&t).unwrap() * &r)
+        let loss = |t: &Tensor| -> f64 {
+            (softmax_last_dim(t).unwrap() * &r)
                 .unwrap()
                 .sum_all()
                 .unwrap()
@@ -578,22 +560,15 @@ mod tests {
                 .unwrap()
         };
         let x =
-            candle_core::Var::from_tensor(&Tensor::from_vec(xv.clone(), (2, 3, 7), &dev).unwrap())
-                .unwrap();
+            candle_core::Var::from_tensor(&Tensor::from_vec(xv, (2, 3, 7), &dev).unwrap()).unwrap();
         let g = (softmax_last_dim(x.as_tensor()).unwrap() * &r)
             .unwrap()
             .sum_all()
             .unwrap()
             .backward()
             .unwrap();
-        let gx: Vec<f64> = g
-            .get(x.as_tensor())
-            .expect("softmax dropped the gradient")
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        check_fd("dsoftmax", &xv, &gx, &loss);
+        let gx = g.get(&x).expect("softmax dropped the gradient");
+        check_fd("dsoftmax", &x, gx, loss);
     }
 
     #[test]
@@ -612,22 +587,14 @@ mod tests {
                 "layers.1.weight"
             ]
         );
-        let xv = lcg_vec(8, 2 * 4, -2.0, 2.0);
-        let x = candle_core::Var::from_tensor(&Tensor::from_vec(xv.clone(), (2, 4), &dev).unwrap())
-            .unwrap();
+        let xv = uniforms(8, 2 * 4, -2.0, 2.0);
+        let x =
+            candle_core::Var::from_tensor(&Tensor::from_vec(xv, (2, 4), &dev).unwrap()).unwrap();
         let y = mlp.forward(x.as_tensor()).unwrap();
         assert_eq!(y.dims(), &[2, 3]);
         let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let gx: Vec<f64> = g
-            .get(x.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let loss = |p: &[f64]| -> f64 {
-            let t = Tensor::from_vec(p.to_vec(), (2, 4), &dev).unwrap();
-            mlp.forward(&t)
+        let loss = |t: &Tensor| -> f64 {
+            mlp.forward(t)
                 .unwrap()
                 .sqr()
                 .unwrap()
@@ -636,7 +603,7 @@ mod tests {
                 .to_scalar::<f64>()
                 .unwrap()
         };
-        check_fd("dmlp", &xv, &gx, &loss);
+        check_fd("dmlp", &x, g.get(&x).unwrap(), loss);
     }
 
     #[test]

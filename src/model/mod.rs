@@ -21,8 +21,6 @@ pub(crate) mod rowwise;
 pub mod sampler;
 pub mod siglip_text;
 pub(crate) mod skinny;
-#[cfg(test)]
-mod test_util;
 pub mod threads;
 pub mod toy_text;
 

@@ -287,7 +287,7 @@ impl MaxPoolBwd {
 mod tests {
     use super::*;
     use crate::model::resnet::max_pool2d_padded;
-    use crate::model::test_util::max_abs;
+    use crate::testutil::max_abs;
     use candle_core::{Device, Var};
 
     /// Distinct values (no ties), both signs.

@@ -561,7 +561,7 @@ pub fn is_bn_buffer(name: &str) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::max_abs_diff;
+    use crate::testutil::{check_gradient, max_abs_diff};
     use candle_core::Device;
     use candle_nn::VarMap;
 
@@ -575,11 +575,9 @@ mod tests {
         (t, vm)
     }
 
-    /// Seeded (see `test_util::randn`).
+    /// Seeded (see `testutil::randn`).
     fn randn(shape: &[usize], dtype: DType) -> Tensor {
-        crate::model::test_util::randn(shape)
-            .to_dtype(dtype)
-            .unwrap()
+        crate::testutil::randn(shape).to_dtype(dtype).unwrap()
     }
 
     #[test]
@@ -705,31 +703,13 @@ mod tests {
             ("layer3.1.bn2.bias", 11),
         ] {
             let var = &vars[name];
-            let analytic: Vec<f64> = grads
-                .get(var)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
             let orig = var.as_tensor().copy().unwrap();
-            let flat: Vec<f64> = orig.flatten_all().unwrap().to_vec1().unwrap();
-            let h = 1e-6;
-            let eval = |delta: f64| {
-                let mut p = flat.clone();
-                p[index] += delta;
-                var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu).unwrap())
-                    .unwrap();
+            let g = grads.get(var).unwrap();
+            check_gradient(name, &orig, g, [index], 1e-6, 1e-4, |p| {
+                var.set(p).unwrap();
                 loss(&t)
-            };
-            let numeric = (eval(h) - eval(-h)) / (2.0 * h);
+            });
             var.set(&orig).unwrap();
-            let a = analytic[index];
-            let tol = 1e-4 * (1.0 + a.abs().max(numeric.abs()));
-            assert!(
-                (a - numeric).abs() < tol,
-                "{name}[{index}]: analytic {a} vs numeric {numeric}"
-            );
         }
     }
 

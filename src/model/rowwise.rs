@@ -298,7 +298,7 @@ impl SoftmaxBwd {
 mod tests {
     use super::*;
     use crate::model::layers;
-    use crate::model::test_util::{grads_of, max_abs, randn};
+    use crate::testutil::{grads_of, max_abs, randn};
     use candle_core::{Device, Var};
 
     /// `max |a − b| ≤ tol · max(max |b|, 10⁻³)`.

@@ -187,7 +187,7 @@ pub fn neighbourhood_mean(features: &Tensor, points: &Tensor, radius: usize) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::test_util::{abs_sum, grads_of_sq, max_abs};
+    use crate::testutil::{abs_sum, check_gradient, grads_of_sq, max_abs};
     use candle_core::{Device, Var};
 
     /// The 1×1×3×4 test map (non-linear, so a wrong corner pairing changes the value).
@@ -302,7 +302,7 @@ mod tests {
     }
 
     /// Central finite differences in f64 (eps 1e-6) against the analytic gradients of
-    /// L = Σ out ⊙ R; tolerance 1e-6 absolute + 1e-6 relative.
+    /// L = Σ out ⊙ R at every element; tolerance 1e-6 (`testutil::check_gradient`).
     #[test]
     fn gradients_match_finite_differences() {
         let dev = Device::Cpu;
@@ -322,64 +322,36 @@ mod tests {
         }
         let rv = rng.uniforms(b * n * c, -1.0, 1.0);
         let r = Tensor::from_vec(rv, (b, n, c), &dev).unwrap();
-        let loss = |f: &[f64], p: &[f64]| -> f64 {
-            let f = Tensor::from_vec(f.to_vec(), (b, c, h, w), &dev).unwrap();
-            let p = Tensor::from_vec(p.to_vec(), (b, n, 2), &dev).unwrap();
-            (bilinear_sample(&f, &p).unwrap() * &r)
+        let loss = |f: &Tensor, p: &Tensor| -> f64 {
+            (bilinear_sample(f, p).unwrap() * &r)
                 .unwrap()
                 .sum_all()
                 .unwrap()
                 .to_scalar::<f64>()
                 .unwrap()
         };
-        let fvar =
-            Var::from_tensor(&Tensor::from_vec(fv.clone(), (b, c, h, w), &dev).unwrap()).unwrap();
-        let pvar =
-            Var::from_tensor(&Tensor::from_vec(pv.clone(), (b, n, 2), &dev).unwrap()).unwrap();
-        let out = bilinear_sample(fvar.as_tensor(), pvar.as_tensor()).unwrap();
-        let grads = (out * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let gf: Vec<f64> = grads
-            .get(fvar.as_tensor())
-            .expect("no feature gradient")
-            .flatten_all()
+        let f = Var::from_tensor(&Tensor::from_vec(fv, (b, c, h, w), &dev).unwrap()).unwrap();
+        let p = Var::from_tensor(&Tensor::from_vec(pv, (b, n, 2), &dev).unwrap()).unwrap();
+        let grads = (bilinear_sample(&f, &p).unwrap() * &r)
             .unwrap()
-            .to_vec1()
-            .unwrap();
-        let gp: Vec<f64> = grads
-            .get(pvar.as_tensor())
-            .expect("no point gradient")
-            .flatten_all()
+            .sum_all()
             .unwrap()
-            .to_vec1()
+            .backward()
             .unwrap();
-        let eps = 1e-6;
-        let check = |name: &str, analytic: &[f64], which: usize| {
-            let mut nonzero = 0;
-            for i in 0..analytic.len() {
-                let (mut fp, mut fm, mut pp, mut pm) =
-                    (fv.clone(), fv.clone(), pv.clone(), pv.clone());
-                if which == 0 {
-                    fp[i] += eps;
-                    fm[i] -= eps;
-                } else {
-                    pp[i] += eps;
-                    pm[i] -= eps;
-                }
-                let num = (loss(&fp, &pp) - loss(&fm, &pm)) / (2.0 * eps);
-                let tol = 1e-6 + 1e-6 * num.abs();
-                assert!(
-                    (num - analytic[i]).abs() < tol,
-                    "{name}[{i}]: numeric {num}, analytic {}",
-                    analytic[i]
-                );
-                if num.abs() > 1e-3 {
-                    nonzero += 1;
-                }
-            }
-            assert!(nonzero > 0, "{name}: all gradients zero");
-        };
-        check("d/dfeatures", &gf, 0);
-        check("d/dpoints", &gp, 1);
+        let gf = grads.get(&f).expect("no feature gradient");
+        let gp = grads.get(&p).expect("no point gradient");
+        let nf = check_gradient("d/dfeatures", &f, gf, 0..gf.elem_count(), 1e-6, 1e-6, |t| {
+            loss(t, &p)
+        });
+        let np = check_gradient("d/dpoints", &p, gp, 0..gp.elem_count(), 1e-6, 1e-6, |t| {
+            loss(&f, t)
+        });
+        for (name, numeric) in [("d/dfeatures", nf), ("d/dpoints", np)] {
+            assert!(
+                numeric.iter().any(|v| v.abs() > 1e-3),
+                "{name}: all gradients zero"
+            );
+        }
     }
 
     #[test]

@@ -541,7 +541,7 @@ impl TextEncoder {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::model::test_util::values as v;
+    use crate::testutil::values as v;
     use candle_nn::VarMap;
 
     pub(crate) fn tiny() -> SiglipTextConfig {

@@ -1,4 +1,8 @@
-//! Helpers shared by the model's unit tests (custom kernels against candle's own ops).
+//! Helpers shared by the crate's unit tests: reproducible random tensors ([`randn`], drawn
+//! from the crate's seeded RNG, `util::rng::SplitMix64`), comparisons of a kernel against a
+//! reference (`rel_err`, `assert_close`, `max_abs_diff`, …), the usual test losses
+//! (`grads_of`, `grads_of_sq`, `dot`) and the one finite-difference gradient checker,
+//! [`check_gradient`].
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 
@@ -120,4 +124,45 @@ pub fn narrowed(t: &Tensor, ranges: &[(usize, usize, usize)]) -> Tensor {
     ranges.iter().fold(t.clone(), |t, &(dim, start, len)| {
         t.narrow(dim, start, len).unwrap()
     })
+}
+
+/// Checks `analytic` (the gradient of `loss` at `x`) against central differences at the flat
+/// (row-major) indices `at`, and returns the numeric gradients there, in order.
+///
+/// Element `i` of `x` is moved by `±eps` in f64 and `loss` is evaluated on a fresh tensor of
+/// `x`'s shape, dtype and device holding those values (rounded to `x`'s dtype: an f32 `x` moves
+/// by `eps` up to f32 rounding, so it needs a large `eps`). The numeric gradient
+/// `(L(x + eps) − L(x − eps)) / 2eps` must satisfy
+/// `|numeric − analytic| < tol · (1 + max(|numeric|, |analytic|))`; the first index that does
+/// not fails the test with its numeric and analytic values. `loss` may have side effects (set a
+/// variable from its argument); restoring them afterwards is the caller's.
+#[track_caller]
+pub fn check_gradient(
+    name: &str,
+    x: &Tensor,
+    analytic: &Tensor,
+    at: impl IntoIterator<Item = usize>,
+    eps: f64,
+    tol: f64,
+    loss: impl Fn(&Tensor) -> f64,
+) -> Vec<f64> {
+    assert_eq!(analytic.dims(), x.dims(), "{name}: gradient shape");
+    let (xv, av) = (values(x), values(analytic));
+    let loss_at = |i: usize, delta: f64| {
+        let mut v = xv.clone();
+        v[i] += delta;
+        let t = Tensor::from_vec(v, x.dims(), x.device()).unwrap();
+        loss(&t.to_dtype(x.dtype()).unwrap())
+    };
+    let mut numerics = Vec::new();
+    for i in at {
+        let numeric = (loss_at(i, eps) - loss_at(i, -eps)) / (2.0 * eps);
+        let a = av[i];
+        assert!(
+            (numeric - a).abs() < tol * (1.0 + numeric.abs().max(a.abs())),
+            "{name}[{i}]: numeric {numeric}, analytic {a} (eps {eps}, tol {tol})"
+        );
+        numerics.push(numeric);
+    }
+    numerics
 }
