@@ -22,6 +22,8 @@ bash scripts/setup-sim.sh
 bash scripts/setup-sim.sh --plus
 # ur_rtde from PyPI (.venv-ur), the independent client of the robot tests (tests/ur_rtde.rs).
 bash scripts/setup-ur-rtde.sh
+# tensorboard from PyPI (.venv-tb), whose loader reads fram-train's event files (tests/train.rs).
+bash scripts/setup-tensorboard.sh
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -54,6 +54,66 @@ fn train(config: &Path, run: &Path, args: &[&str]) -> (bool, String) {
     )
 }
 
+/// What TensorBoard's own loader (`EventAccumulator`, in `.venv-tb` of
+/// `scripts/setup-tensorboard.sh`) reads from the run's event files: scalars as tag → [(step,
+/// value)] and images as tag → [(step, width, height, decoded width, decoded height)].
+fn tensorboard(run: &Path) -> serde_json::Value {
+    let venv = std::env::var_os("FRAM_TB_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv-tb"));
+    let py = venv.join("bin/python");
+    assert!(
+        py.is_file(),
+        "no tensorboard venv at {}: run `bash scripts/setup-tensorboard.sh` (scripts/test.sh does)",
+        venv.display()
+    );
+    let out = Command::new(py)
+        .arg(root().join("scripts/tensorboard/read_events.py"))
+        .arg(run)
+        .output()
+        .expect("python");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("json")
+}
+
+/// Every number of every metrics line is the TensorBoard scalar `<split>/<key>` at its step
+/// (as f32), and TensorBoard has no other scalar points.
+fn assert_scalars_match_metrics(tb: &serde_json::Value, m: &[serde_json::Value]) {
+    let mut expected = std::collections::BTreeMap::<String, Vec<(u64, f64)>>::new();
+    for l in m {
+        let step = l["step"].as_u64().expect("step");
+        let split = l["split"].as_str().expect("split");
+        for (k, v) in l.as_object().expect("object") {
+            if let (true, Some(x)) = (k != "step", v.as_f64()) {
+                expected
+                    .entry(format!("{split}/{k}"))
+                    .or_default()
+                    .push((step, x));
+            }
+        }
+    }
+    let scalars = tb["scalars"].as_object().expect("scalars");
+    let tags: Vec<&String> = scalars.keys().collect();
+    assert_eq!(tags, expected.keys().collect::<Vec<_>>());
+    for (tag, want) in &expected {
+        let got: Vec<(u64, f64)> = scalars[tag]
+            .as_array()
+            .expect("points")
+            .iter()
+            .map(|p| (p[0].as_u64().expect("step"), p[1].as_f64().expect("value")))
+            .collect();
+        assert_eq!(got.len(), want.len(), "{tag}: {got:?} vs {want:?}");
+        for ((gs, gv), (ws, wv)) in got.iter().zip(want) {
+            assert_eq!(gs, ws, "{tag}");
+            assert_eq!(*gv as f32, *wv as f32, "{tag} at step {ws}");
+        }
+    }
+}
+
 fn metrics(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .expect("metrics")
@@ -93,6 +153,32 @@ fn tiny_run_learns_writes_metrics_and_checkpoints_that_serve() {
             .any(|l| l["split"] == "val" && l["traj_px"].is_number()),
         "no validation"
     );
+    // TensorBoard reads the same numbers, and a trajectory picture at each validation: per
+    // view (2 in tiny.toml) the label and the prediction side by side.
+    let tb = tensorboard(&run);
+    assert_scalars_match_metrics(&tb, &m);
+    let val_steps: Vec<u64> = m
+        .iter()
+        .filter(|l| l["split"] == "val")
+        .map(|l| l["step"].as_u64().expect("step"))
+        .collect();
+    let pictures = tb["images"]["val/trajectories"]
+        .as_array()
+        .expect("val/trajectories images");
+    let steps: Vec<u64> = pictures
+        .iter()
+        .map(|p| p[0].as_u64().expect("step"))
+        .collect();
+    assert_eq!(steps, val_steps);
+    for p in pictures {
+        assert_eq!(
+            (&p[1], &p[2]),
+            (&p[3], &p[4]),
+            "Summary.Image size vs PNG: {p}"
+        );
+        let (w, h) = (p[3].as_u64().expect("w"), p[4].as_u64().expect("h"));
+        assert!(w > 2 * h && h > 100, "{w}×{h}: four panels side by side");
+    }
     // Only what `last` and `best` point at is kept (no periodic checkpoints in tiny.toml).
     let steps: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
         .expect("checkpoints")
@@ -163,6 +249,27 @@ fn resume_continues_exactly() {
     for (x, y) in a.iter().zip(&b) {
         assert_eq!(x, y, "resumed run differs");
     }
+    // Two event files, one per invocation; TensorBoard reads them as the one run that
+    // metrics.jsonl holds (the resumed file's SessionLog.START drops nothing here: the first
+    // invocation stopped at its checkpoint).
+    let tb = tensorboard(&two);
+    assert_scalars_match_metrics(&tb, &metrics(&two));
+    // TensorBoard's own Event proto parses each file's head: the version, and in the resumed
+    // file the SessionLog.START at the first step it writes (TensorBoard drops the events from
+    // that step on of the files before: the orphans of a run killed after its checkpoint).
+    let files = tb["files"].as_array().expect("files");
+    assert_eq!(files.len(), 2, "{files:?}");
+    assert_eq!(
+        files[0][0],
+        serde_json::json!([0, "file_version:brain.Event:2"])
+    );
+    assert_eq!(
+        files[1][0],
+        serde_json::json!([0, "file_version:brain.Event:2"])
+    );
+    assert_eq!(files[1][1], serde_json::json!([4, "session_log:START"]));
+    let resumed = files[1].as_array().expect("events");
+    assert!(resumed[2..].iter().all(|e| e[1] == "summary"), "{files:?}");
 }
 
 #[test]

@@ -2269,7 +2269,7 @@ MSG: test_msgs/Empty
     }
 
     #[test]
-    fn large_image_decodes_to_one_byte_buffer_quickly() {
+    fn large_image_decodes_to_one_byte_buffer() {
         let r = reg("sensor_msgs/msg/CompressedImage", schemas::COMPRESSED_IMAGE);
         let data: Vec<u8> = (0..8 << 20).map(|i: u32| (i % 251) as u8).collect();
         let v = Value::structure([
@@ -2278,10 +2278,10 @@ MSG: test_msgs/Empty
             ("data", Value::Bytes(data.clone())),
         ]);
         let bytes = encode(&r, "sensor_msgs/msg/CompressedImage", &v).unwrap();
-        let start = std::time::Instant::now();
         let back = decode(&r, "sensor_msgs/msg/CompressedImage", &bytes).unwrap();
-        let elapsed = start.elapsed();
+        // One `Bytes` buffer (`bytes_at` reads no per-element array); its speed is the mcap
+        // bench's business, not a timed test's.
+        assert!(matches!(back.get("data"), Ok(Value::Bytes(_))));
         assert_eq!(back.bytes_at("data").unwrap(), &data[..]);
-        assert!(elapsed.as_millis() < 100, "8 MB decode took {elapsed:?}");
     }
 }

@@ -6,3 +6,4 @@ mod fused;
 pub mod optim;
 pub mod plot;
 pub mod run;
+pub mod tensorboard;

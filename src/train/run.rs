@@ -9,7 +9,8 @@
 //! steps, `"split": "val"` lines at validations), `config.toml` (the resolved config), and
 //! `checkpoints/step_NNNNNNNN/` with `model.safetensors` + `model.json` (EMA weights: what
 //! evaluation loads, e.g. `fram-eval --checkpoint RUN/checkpoints/last/model`) and
-//! `train.safetensors` + `train.json` (raw weights, optimiser and EMA state, step, seed, config).
+//! `train.safetensors` + `train.json` (raw weights, optimiser and EMA state, step, seed, config),
+//! and one TensorBoard event file per invocation ([`crate::train::tensorboard`]).
 //! A checkpoint directory is written under a temporary name and renamed when complete; `last` and
 //! `best` are symbolic links replaced atomically. A `kill -9` at any moment leaves `last` pointing
 //! at a complete checkpoint.
@@ -32,6 +33,7 @@ use crate::model::{trainable_vars, Batch, FlowNoise, Fram, LossWeights};
 use crate::policy::{build_from_file, PolicyError};
 use crate::train::config::ConfigFile;
 use crate::train::optim::{Adam, AdamConfig, Ema};
+use crate::train::tensorboard::{trajectory_picture, EventWriter};
 use crate::util::rng::SplitMix64;
 
 /// Why training stopped with an error.
@@ -49,6 +51,8 @@ pub enum TrainError {
         #[source]
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Events(#[from] crate::util::path_io::PathIoError),
     #[error("{0}")]
     Invalid(String),
     #[error("step {step}: {term} is {value}; stopped, the last good checkpoint is kept")]
@@ -401,6 +405,8 @@ struct Trainer<'a> {
     native_size: Option<usize>,
     metrics: std::fs::File,
     metrics_path: PathBuf,
+    /// The TensorBoard event file of this invocation.
+    events: EventWriter,
     batches: std::sync::mpsc::Receiver<Loaded>,
     loader: Option<std::thread::JoinHandle<()>>,
     /// Optimisation steps done (the next step's index).
@@ -489,6 +495,7 @@ impl<'a> Trainer<'a> {
             .append(true)
             .open(&metrics_path)
             .map_err(io(&metrics_path))?;
+        let events = EventWriter::create(run_dir, done, opts.resume)?;
         let norm = ds.normalization().clone();
         let native_size = ds.native_image_size();
         let ds = Arc::new(ds);
@@ -512,6 +519,7 @@ impl<'a> Trainer<'a> {
             native_size,
             metrics,
             metrics_path,
+            events,
             batches,
             loader: Some(loader),
             done,
@@ -654,10 +662,13 @@ impl<'a> Trainer<'a> {
             &self.weights,
         );
         self.ema.swap(&self.vars)?;
-        let (loss, mut line) = v?;
+        let (loss, mut line, picture) = v?;
         line.insert("step".into(), self.done.into());
         line.insert("split".into(), "val".into());
         self.write_metrics(line)?;
+        if let Some(img) = picture {
+            self.events.image(self.done, "val/trajectories", &img)?;
+        }
         let best = self.best_val.is_none_or(|b| loss < b);
         if best {
             self.best_val = Some(loss);
@@ -670,6 +681,17 @@ impl<'a> Trainer<'a> {
         line: serde_json::Map<String, serde_json::Value>,
     ) -> Result<(), TrainError> {
         let path = &self.metrics_path;
+        // Every number of the line as a TensorBoard scalar `<split>/<key>`.
+        let split = line
+            .get("split")
+            .and_then(|s| s.as_str())
+            .unwrap_or("train");
+        let scalars: Vec<(String, f64)> = line
+            .iter()
+            .filter(|(k, _)| *k != "step")
+            .filter_map(|(k, v)| v.as_f64().map(|x| (format!("{split}/{k}"), x)))
+            .collect();
+        self.events.scalars(self.done, &scalars)?;
         writeln!(self.metrics, "{}", serde_json::Value::Object(line)).map_err(io(path))?;
         self.metrics.flush().map_err(io(path))
     }
@@ -816,7 +838,7 @@ fn validation(
     text: &TextEncoder,
     dev: &Device,
     w: &LossWeights,
-) -> Result<(f64, serde_json::Map<String, serde_json::Value>), TrainError> {
+) -> Result<ValidationResult, TrainError> {
     let tc = &cfg.train;
     let val = ds.val_samples();
     let stride = (val.len() / (tc.val_batches * tc.batch_size).max(1)).max(1);
@@ -828,6 +850,7 @@ fn validation(
         .collect();
     let (mut sums, mut n) = ([0f64; 5], 0usize);
     let (mut px, mut px_n) = (0f64, 0f64);
+    let mut picture = None;
     for (bi, chunk) in picked.chunks(tc.batch_size).enumerate() {
         let mut b = ds.batch(chunk, cfg.model.image_size, None, 0)?;
         ds.normalize_batch(&mut b);
@@ -854,6 +877,11 @@ fn validation(
         }
         n += chunk.len();
         if let Some(z) = model.encode(&obs, false)?.traj {
+            if bi == 0 {
+                let pred = z.get(0)?.narrow(2, 0, 2)?.to_dtype(DType::F32)?;
+                let pred = pred.flatten_all()?.to_vec1::<f32>()?;
+                picture = Some(trajectory_picture(&b, 0, &cfg.model.views, &pred));
+            }
             let half = cfg.model.image_size as f64 / 2.0;
             let d = (z.narrow(3, 0, 2)? - x.traj.narrow(3, 0, 2)?)?;
             let dist = d.sqr()?.sum_keepdim(3)?.sqrt()?.squeeze(3)?; // (B, V, K) normalised
@@ -876,8 +904,17 @@ fn validation(
         crate::train::config::BestMetric::Action => action,
         crate::train::config::BestMetric::Total => sums[0] / n,
     };
-    Ok((picked, line))
+    Ok((picked, line, picture))
 }
+
+/// What [`validation`] returns: the metric that picks the best checkpoint, the val metrics
+/// line, and the trajectory picture of the first validation sample (models with a trajectory
+/// head).
+type ValidationResult = (
+    f64,
+    serde_json::Map<String, serde_json::Value>,
+    Option<image::RgbImage>,
+);
 
 #[cfg(test)]
 mod tests {
