@@ -6,7 +6,7 @@ use nalgebra::Vector3;
 use serde_json::Value;
 
 use fram::data::libero::LiberoFile;
-use fram::geometry::layout::POINT_DIM;
+use fram::geometry::POINT_DIM;
 use fram::label::job::track_from_poses;
 use fram::label::{label_demo, LabelConfig, RobotNames, Scene};
 

@@ -11,9 +11,7 @@ use fram::data::libero::LiberoFile;
 use fram::data::mcap_reader::testing::{ChunkCompression, RecordingWriter, WriterOptions};
 use fram::data::robot_demos;
 use fram::data::ros_msg::{schemas, MsgRegistry};
-use fram::geometry::camera::{Camera, Lens};
-use fram::geometry::distortion::CameraModel;
-use fram::geometry::Ur5e;
+use fram::geometry::{Camera, CameraModel, Lens, Ur5e};
 use nalgebra::Point3;
 
 const FPS: f64 = 30.0;
@@ -229,7 +227,7 @@ fn write_recording(path: &Path, faults: Faults) {
                 let mut v = js.value();
                 set_stamp(&mut v, t);
                 let q = joints(arm, i as f64 / (2.0 * FPS));
-                let names = fram::geometry::ur5e::UR_JOINTS
+                let names = fram::geometry::UR_JOINTS
                     .iter()
                     .map(|n| Value::from(format!("{side}_{n}")))
                     .collect();

@@ -14,7 +14,7 @@ use fram::model::{
     is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
 };
 use fram::policy::{Policy, PolicyObservation};
-use fram::util::rng::SplitMix64;
+use fram::util::SplitMix64;
 
 mod common;
 use common::fixture;

@@ -564,7 +564,7 @@ fn fault_malformed_gives_malformed_then_recovers() {
 #[test]
 fn server_survives_malformed_clients() {
     let (s, toy) = server();
-    let mut rng = fram::util::rng::SplitMix64::new(7);
+    let mut rng = fram::util::SplitMix64::new(7);
     let mut garbage: Vec<Vec<u8>> = vec![
         vec![0, 2, b'V'],                   // size below the header
         vec![0, 3, b'R'],                   // unknown type

@@ -1,7 +1,9 @@
 //! Rotation representations: axis-angle (LIBERO's `ee_ori`), quaternions (MuJoCo's `w x y z`
 //! order and robosuite's `x y z w` order), the continuous 6-D representation of Zhou et al.
 //! (first two columns of R), and orientation interpolation.
-use nalgebra::{Matrix3, Quaternion, Rotation3, Unit, UnitQuaternion, Vector3};
+#[cfg(test)]
+use nalgebra::Matrix3;
+use nalgebra::{Quaternion, Rotation3, Unit, UnitQuaternion, Vector3};
 
 /// Rotation from an axis-angle vector (axis · angle in radians), as robosuite's `quat2axisangle`
 /// produces it. Any angle is accepted; the zero vector is the identity.
@@ -37,6 +39,7 @@ pub fn quat_wxyz(q: [f64; 4]) -> Option<UnitQuaternion<f64>> {
 }
 
 /// Unit quaternion from robosuite's `x y z w` order. Returns `None` for a zero or non-finite input.
+#[cfg(test)]
 pub fn quat_xyzw(q: [f64; 4]) -> Option<UnitQuaternion<f64>> {
     quat_wxyz([q[3], q[0], q[1], q[2]])
 }
@@ -57,6 +60,7 @@ pub fn to_rot6d(r: &Rotation3<f64>) -> [f64; 6] {
 
 /// Rotation from a 6-D representation by Gram–Schmidt. Returns `None` when the two columns are
 /// (nearly) parallel or zero.
+#[cfg(test)]
 pub fn from_rot6d(x: [f64; 6]) -> Option<Rotation3<f64>> {
     let a = Vector3::new(x[0], x[1], x[2]);
     let b = Vector3::new(x[3], x[4], x[5]);
@@ -69,6 +73,7 @@ pub fn from_rot6d(x: [f64; 6]) -> Option<Rotation3<f64>> {
 }
 
 /// Spherical interpolation between two orientations, `s` in [0, 1], along the shorter arc.
+#[cfg(test)]
 pub fn slerp(a: &Rotation3<f64>, b: &Rotation3<f64>, s: f64) -> Rotation3<f64> {
     let qa = UnitQuaternion::from_rotation_matrix(a);
     let qb = UnitQuaternion::from_rotation_matrix(b);
@@ -81,11 +86,14 @@ pub fn slerp(a: &Rotation3<f64>, b: &Rotation3<f64>, s: f64) -> Rotation3<f64> {
 
 /// Orientation of a sequence of frame orientations at a continuous time `tau` (frame index),
 /// slerping between the two neighbouring frames. `tau` is clamped into the sequence.
+#[cfg(test)]
 pub fn interpolate_sequence(seq: &[Rotation3<f64>], tau: f64) -> Rotation3<f64> {
     interpolate(seq, tau, Rotation3::identity(), slerp)
 }
 
-/// [`interpolate_sequence`] for a sequence of unit quaternions (the label generator's EE track).
+/// Orientation of a sequence of unit quaternions (the label generator's EE track) at a
+/// continuous time `tau` (frame index), slerping between the two neighbouring frames. `tau` is
+/// clamped into the sequence.
 pub fn interpolate_quaternions(seq: &[UnitQuaternion<f64>], tau: f64) -> UnitQuaternion<f64> {
     interpolate(seq, tau, UnitQuaternion::identity(), |a, b, s| {
         a.try_slerp(b, s, 1e-12).unwrap_or(*a)

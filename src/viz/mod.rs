@@ -21,7 +21,8 @@
 //! [`side_by_side`] joins several panels (e.g. camera views) horizontally;
 //! [`save_png`] writes atomically.
 
-pub mod font;
+// The bitmap font behind `draw_text` (crate-private: `sim::video` measures with it).
+pub(crate) mod font;
 
 use std::path::{Path, PathBuf};
 
@@ -246,7 +247,7 @@ pub fn side_by_side(panels: &[RgbImage], gap: u32, background: Rgb<u8>) -> RgbIm
     out
 }
 
-/// Writes `img` as PNG to `path` atomically ([`crate::util::fs::write_with`]): `path` never
+/// Writes `img` as PNG to `path` atomically (`crate::util::fs::write_with`): `path` never
 /// holds a partial file, and on failure no temporary is left. Errors name `path`.
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), VizError> {
     use image::ImageEncoder;
