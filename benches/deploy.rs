@@ -39,8 +39,7 @@ fn policy(config: &Path) -> Policy {
     let dev = candle_core::Device::Cpu;
     let (model, varmap, enc) = build_from_file(&cfg.model, &cfg.weights, 0, &dev).expect("model");
     // Random weights: no data statistics to scale by.
-    let norm =
-        fram::model::normalize::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
+    let norm = fram::model::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
     Policy::new(model, varmap, enc, dev, norm).expect("policy")
 }
 

@@ -10,7 +10,7 @@
 //! `paper/train224`, `paper/train128`, `tiny/latency`, `tiny/train64`, `tiny/train128`), e.g.
 //! `cargo bench --bench model -- train` runs only the training steps; no argument runs all.
 //!
-//! The bench keeps freed memory in the heap as the binaries do ([`fram::model::heap`]); setting
+//! The bench keeps freed memory in the heap as the binaries do ([`fram::model::keep_freed_memory`]); setting
 //! any glibc `MALLOC_*_` tunable or `GLIBC_TUNABLES` turns that off. Environment effects are measured by launching
 //! the process twice (they must be set before the process starts), e.g.
 //! `GLIBC_TUNABLES=glibc.malloc.check=0 cargo bench --bench model -- train` (glibc's own heap
@@ -442,10 +442,10 @@ fn gflops(flops: f64, ms: f64) -> f64 {
 }
 
 fn main() {
-    // As the binaries do (see fram::model::threads): set before `RAYON_NUM_THREADS` is read.
+    // As the binaries do (see fram::model::fix_thread_count): set before `RAYON_NUM_THREADS` is read.
     let rayon_env = std::env::var("RAYON_NUM_THREADS").ok();
-    fram::model::threads::fix_thread_count();
-    let heap_kept = fram::model::heap::keep_freed_memory();
+    fram::model::fix_thread_count();
+    let heap_kept = fram::model::keep_freed_memory();
     let filters: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| !a.starts_with("--"))
@@ -495,9 +495,9 @@ fn main() {
         rayon::current_num_threads(),
         rayon_env
             .as_deref()
-            .unwrap_or("unset (set to candle's count by fram::model::threads)"),
+            .unwrap_or("unset (set to candle's count by fram::model::fix_thread_count)"),
         if heap_kept {
-            "freed memory kept for reuse (fram::model::heap)"
+            "freed memory kept for reuse (fram::model::keep_freed_memory)"
         } else {
             "glibc's own settings (a `MALLOC_*_` tunable is set, or not glibc)"
         },

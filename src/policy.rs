@@ -3,7 +3,7 @@
 //! embeddings, and sample H-step action chunks by flow matching. Besides the actions it returns
 //! the predicted trajectory of every view and the positions the local features were read from,
 //! for pictures and videos. States are normalised and actions un-normalised here with the
-//! checkpoint's statistics ([`crate::model::normalize`]): callers see robot units only.
+//! checkpoint's statistics ([`crate::model::Normalization`]): callers see robot units only.
 use std::path::Path;
 
 use candle_core::{Device, Tensor};

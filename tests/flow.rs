@@ -8,12 +8,9 @@ use std::collections::BTreeSet;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
 
-use fram::model::fram::euler_integrate;
-use fram::model::init::seeded_var_builder;
-use fram::model::loss::{flow_interpolation, masked_mse};
-use fram::model::resnet::ResNet18Trunk;
 use fram::model::{
-    trainable_vars, Batch, FlowNoise, Fram, FramConfig, LossWeights, Targets, Variant,
+    euler_integrate, flow_interpolation, masked_mse, seeded_var_builder, trainable_vars, Batch,
+    FlowNoise, Fram, FramConfig, LossWeights, ResNet18Trunk, Targets, Variant,
 };
 use fram::train::optim::{backbone_groups, Adam, AdamConfig, BACKBONE_PREFIX};
 

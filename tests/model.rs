@@ -213,7 +213,7 @@ fn flat_grads(vm: &VarMap, loss: &Tensor) -> (Vec<f32>, Vec<DType>) {
 fn half_precision_compute_follows_f32_with_f32_master_weights() {
     let cfg = FramConfig::tiny(Variant::Fram);
     let vm = VarMap::new();
-    let vb = || fram::model::init::seeded_var_builder(&vm, 3, DType::F32, &Device::Cpu);
+    let vb = || fram::model::seeded_var_builder(&vm, 3, DType::F32, &Device::Cpu);
     let m32 = Fram::new(&cfg, vb()).expect("model");
     let err = Fram::new(&cfg, vb())
         .expect("model")

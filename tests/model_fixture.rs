@@ -8,10 +8,9 @@ use fram::data::dataset::{Dataset, Expect, SampleRef};
 use fram::data::libero::LiberoFile;
 use fram::label::job::{label_file, JobSettings};
 use fram::model::checkpoint::{self, WeightSourceSpec};
-use fram::model::init::seeded_var_builder;
-use fram::model::toy_text::toy_text_encoder;
 use fram::model::{
-    is_buffer, FlowNoise, Fram, FramConfig, LossWeights, Observation, Targets, Variant,
+    is_buffer, seeded_var_builder, toy_text_encoder, FlowNoise, Fram, FramConfig, LossWeights,
+    Observation, Targets, Variant,
 };
 use fram::policy::{Policy, PolicyObservation};
 use fram::util::SplitMix64;

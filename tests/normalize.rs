@@ -58,7 +58,7 @@ fn libero_actions_train_at_unit_scale_and_come_back_in_robot_units() {
             // A dimension that never moves (the sample's scripted expert never rotates) stays 0
             // instead of being blown up by a tiny σ.
             assert_eq!(*sd, 0.0, "dim {c}");
-            assert_eq!(n.action.std[c], fram::model::normalize::ACTION_STD_FLOOR);
+            assert_eq!(n.action.std[c], fram::model::ACTION_STD_FLOOR);
             continue;
         }
         assert!((0.5..=2.0).contains(sd), "dim {c}: normalised std {sd}");
@@ -68,7 +68,7 @@ fn libero_actions_train_at_unit_scale_and_come_back_in_robot_units() {
         "{stats:?}"
     );
     // The gripper opening state (q0 − q1, metres) is scaled too.
-    assert!(n.state.std[9] >= fram::model::normalize::STATE_STD_FLOOR);
+    assert!(n.state.std[9] >= fram::model::STATE_STD_FLOOR);
 
     // A short training run writes the statistics into the checkpoint; the policy's actions are
     // in the data's units.

@@ -5,12 +5,9 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 
 use fram::model::checkpoint::{self, WeightSourceSpec};
-use fram::model::config::Weights;
-use fram::model::hub::WeightSource;
-use fram::model::resnet::ResNet18Trunk;
-use fram::model::siglip_text::SiglipTextModel;
-use fram::model::toy_text::tokenizer_json;
-use fram::model::{FramConfig, Variant};
+use fram::model::{
+    tokenizer_json, FramConfig, ResNet18Trunk, SiglipTextModel, Variant, WeightSource, Weights,
+};
 use fram::policy::build_from_file;
 
 mod common;

@@ -96,10 +96,10 @@ struct SimArgs {
 
 fn main() -> ExitCode {
     // Before any thread starts: candle's thread count from the environment, not from
-    // /proc/cpuinfo on every matmul (see model::threads).
-    fram::model::threads::fix_thread_count();
-    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
-    fram::model::heap::keep_freed_memory();
+    // /proc/cpuinfo on every matmul (see model::fix_thread_count).
+    fram::model::fix_thread_count();
+    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::keep_freed_memory).
+    fram::model::keep_freed_memory();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::SimController(a)) => run_sim(a),

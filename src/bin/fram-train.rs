@@ -288,7 +288,7 @@ fn init(config: &Path, out: &Path, seed: u64, identity: bool) -> Result<ExitCode
     // The statistics come from the config's data, as training would compute them.
     let (norm, native_size) = if identity {
         (
-            fram::model::normalize::Normalization::identity(m.action_dim, m.state_dim),
+            fram::model::Normalization::identity(m.action_dim, m.state_dim),
             None,
         )
     } else {

@@ -47,7 +47,7 @@ pub struct CheckpointMeta {
     #[serde(default)]
     pub info: serde_json::Map<String, serde_json::Value>,
     /// The action and state statistics the model was trained with: inference refuses a
-    /// checkpoint without them (see [`crate::model::normalize`]).
+    /// checkpoint without them (see [`crate::model::Normalization`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub normalization: Option<crate::model::normalize::Normalization>,
     /// How the training images were made, so an evaluator can make its inputs the same way.

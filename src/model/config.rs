@@ -30,16 +30,6 @@ impl Variant {
     }
 }
 
-/// Where the frozen text encoder comes from.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TextSource {
-    /// Hub repository, e.g. `google/siglip-base-patch16-224`.
-    pub repo: String,
-    /// Revision (branch, tag or commit).
-    pub revision: String,
-}
-
 /// FRAM widths and sizes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -737,12 +737,3 @@ pub fn euler_integrate(
 fn missing() -> candle_core::Error {
     candle_core::Error::Msg("internal: trajectory module missing".into())
 }
-
-/// Device helper for callers: the CPU, or CUDA device 0 when built with `--features cuda`.
-pub fn device(cuda: bool) -> Result<Device> {
-    if cuda {
-        Device::new_cuda(0)
-    } else {
-        Ok(Device::Cpu)
-    }
-}

@@ -1,6 +1,5 @@
 //! Pretrained weights: where they come from ([`WeightSource`], [`resolve`]) and how they become
-//! models ([`load_text_encoder`], [`init_varmap_from_safetensors`], [`init_resnet18`],
-//! [`load_resnet18`]).
+//! models ([`load_text_encoder`], [`init_varmap_from_safetensors`], [`init_resnet18`]).
 //!
 //! Hub files are resolved through the Hugging Face cache layout that `huggingface_hub` and
 //! `hf-hub` share (`<cache>/models--org--name/{refs/<revision>, snapshots/<commit>/<file>}`):
@@ -27,6 +26,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 
+#[cfg(test)]
 use crate::model::resnet::ResNet18Trunk;
 use crate::model::siglip_text::{SiglipTextConfig, SiglipTextModel, TextEncoder, TextError};
 
@@ -36,7 +36,7 @@ pub const SIGLIP_BASE_REPO: &str = "google/siglip-base-patch16-224";
 pub const RESNET18_REPO: &str = "timm/resnet18.tv_in1k";
 /// Files [`load_text_encoder`] reads.
 pub const TEXT_ENCODER_FILES: [&str; 3] = ["model.safetensors", "config.json", "tokenizer.json"];
-/// Files [`init_resnet18`] / [`load_resnet18`] read.
+/// Files [`init_resnet18`] reads.
 pub const RESNET_FILES: [&str; 1] = ["model.safetensors"];
 
 /// Where pretrained files come from.
@@ -405,6 +405,7 @@ fn init_resnet18_from_file(
 
 /// A standalone trunk with pretrained weights as trainable f32 variables of a new `VarMap`
 /// (names without prefix), on `device`.
+#[cfg(test)]
 pub fn load_resnet18(
     source: &WeightSource,
     device: &Device,

@@ -124,11 +124,6 @@ impl Linear {
         Self { weight, bias }
     }
 
-    /// W (out_dim, in_dim).
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
-    }
-
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The bias is added by `bcast::add`, whose backward sums over the tokens fast.
         // Few rows (a batch-1 chunk's tokens, c_t): the dot-product kernel of `skinny`.

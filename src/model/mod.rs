@@ -1,36 +1,54 @@
 //! FRAM in candle (§III B–D of the paper): encoders, FiLM, trajectory decoders, the
 //! trajectory-guided sampler, the flow-matching action expert, losses, ablations, parameter
 //! accounting and checkpoints.
+//!
+//! The submodules are private or crate-private (the rest of the crate reaches in through
+//! `crate::model::<submodule>` paths); what users need is re-exported here. `checkpoint` stays
+//! a public namespace: `checkpoint::{save, load, read_meta, paths, FORMAT}` reads better than
+//! those names at the top of `model`.
 pub(crate) mod batchnorm;
-pub(crate) mod bcast;
-pub(crate) mod bn_eval;
+mod bcast;
+mod bn_eval;
 pub mod checkpoint;
-pub mod config;
-pub(crate) mod conv;
-pub mod fram;
-pub mod heap;
-pub mod hub;
-pub mod init;
+pub(crate) mod config;
+mod conv;
+mod fram;
+pub(crate) mod heap;
+pub(crate) mod hub;
+pub(crate) mod init;
 mod kernel_util;
-pub mod layers;
-pub mod loss;
-pub mod normalize;
-pub(crate) mod pool;
-pub mod resnet;
-pub(crate) mod rowwise;
-pub mod sampler;
-pub mod siglip_text;
-pub(crate) mod skinny;
+mod layers;
+mod loss;
+pub(crate) mod normalize;
+mod pool;
+pub(crate) mod resnet;
+mod rowwise;
+pub(crate) mod sampler;
+pub(crate) mod siglip_text;
+mod skinny;
 #[cfg(test)]
 mod test_util;
-pub mod threads;
-pub mod toy_text;
+pub(crate) mod threads;
+pub(crate) mod toy_text;
 
-pub use config::{FramConfig, Variant};
+// The network, its configuration and its inputs and outputs.
+pub use config::{FramConfig, InvalidConfig, Variant, Weights};
 pub use fram::{
     euler_integrate, Batch, Condition, ExpertCache, FlowNoise, Fram, LossWeights, Losses,
     Observation, Targets,
 };
+pub use init::seeded_var_builder;
+pub use loss::{flow_interpolation, masked_mse};
+pub use resnet::{BatchNorm2d, ResNet18Trunk};
+// The normalisation a checkpoint carries.
+pub use normalize::{DimStats, Normalization, ACTION_STD_FLOOR, STATE_STD_FLOOR};
+// Pretrained and toy weights.
+pub use hub::{HubError, LoadError, WeightSource};
+pub use siglip_text::{CacheStats, SiglipTextConfig, SiglipTextModel, TextEncoder, TextError};
+pub use toy_text::{tokenizer_json, toy_text_encoder};
+// Process set-up the binaries and benches do first.
+pub use heap::keep_freed_memory;
+pub use threads::fix_thread_count;
 
 use candle_core::Var;
 use candle_nn::VarMap;

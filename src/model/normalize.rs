@@ -100,7 +100,7 @@ impl DimStats {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Normalization {
-    /// [`METHOD`].
+    /// `METHOD` (`"mean_std"`).
     pub method: String,
     pub action: DimStats,
     pub state: DimStats,

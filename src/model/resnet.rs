@@ -442,7 +442,7 @@ const BLOCKS_PER_STAGE: usize = 2;
 
 /// torchvision ResNet-18 stem + `layer1`..`layer3` (no `layer4`, no `fc`).
 ///
-/// Input `(B, 3, H, W)`, already ImageNet-normalised (see [`imagenet_normalise`]); output
+/// Input `(B, 3, H, W)`, already ImageNet-normalised (see `imagenet_normalise`); output
 /// `(B, 256, ⌈H/16⌉, ⌈W/16⌉)` (exactly H/16 × W/16 for multiples of 16).
 #[derive(Debug, Clone)]
 pub struct ResNet18Trunk {

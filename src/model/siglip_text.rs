@@ -440,7 +440,7 @@ impl TextEncoder {
     }
 
     /// Token ids exactly as HF `SiglipProcessor(text, padding="max_length", truncation=True)`:
-    /// [`canonicalize_text`] (lowercase, no punctuation, single spaces), the tokenizer's own
+    /// `canonicalize_text` (lowercase, no punctuation, single spaces), the tokenizer's own
     /// normaliser / pre-tokeniser / model without its special-token template, then `</s>`
     /// appended, truncated to `max_length` keeping `</s>` last, padded with `</s>` to
     /// `max_length`. No attention mask: SigLIP's text tower is used unmasked.

@@ -10,8 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fram::model::checkpoint::{self, CheckpointMeta, WeightSourceSpec};
-use fram::model::normalize::Normalization;
-use fram::model::FramConfig;
+use fram::model::{FramConfig, Normalization};
 
 /// The repository root.
 pub fn root() -> PathBuf {
