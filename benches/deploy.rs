@@ -15,7 +15,7 @@ use fram::robot::camera::{FrameSource, McapReplay};
 use fram::robot::deploy_config::DeployConfig;
 use fram::robot::session::{self, percentiles, SessionOptions, SessionSetup};
 use fram::robot::sim_controller::SimController;
-use fram::train::config::ConfigFile;
+use fram::train::ConfigFile;
 
 #[path = "../tests/common/mod.rs"]
 mod common;

@@ -23,7 +23,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use fram::model::{trainable_vars, Fram, FramConfig, LossWeights, Variant};
 use fram::train::device_check::RandomBatch;
-use fram::train::optim::{backbone_groups, Adam, AdamConfig, Ema};
+use fram::train::{backbone_groups, Adam, AdamConfig, Ema};
 
 /// Batch of the training step.
 const TRAIN_BATCH: usize = 8;

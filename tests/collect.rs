@@ -139,7 +139,7 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
     assert_eq!(DemoRecord::read(&f, "demo_0").expect("demo_0"), first);
     let seed1 = demo_seed(&file, "demo_1");
     assert!(seed1 > seed && seed1 < 4, "seeds {seed}, {seed1}");
-    assert!(!fram::sim::collect::partial_file(&file).exists());
+    assert!(!fram::sim::partial_file(&file).exists());
 }
 
 #[test]

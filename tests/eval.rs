@@ -312,9 +312,9 @@ fn eval_worker_and_replay_writer_give_the_model_identical_inputs_for_one_state()
     let src = fram::data::libero::LiberoFile::open(&fixture()).expect("fixture");
     let (states, sc) = src.read_states("demo_0").expect("states");
 
-    let mut setup = fram::sim::worker::WorkerSetup::locate(None, None).expect("simulator venv");
+    let mut setup = fram::sim::WorkerSetup::locate(None, None).expect("simulator venv");
     setup.log_dir = Some(tmp.path().to_path_buf());
-    let mut w = fram::sim::worker::Worker::spawn(&setup, 0).expect("worker");
+    let mut w = fram::sim::Worker::spawn(&setup, 0).expect("worker");
     w.open_task("libero_spatial", 0, S, 0).expect("open task");
     let obs = w.reset_state(&states[..sc], false).expect("reset");
     for (view, camera) in [

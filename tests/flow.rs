@@ -12,7 +12,7 @@ use fram::model::{
     euler_integrate, flow_interpolation, masked_mse, seeded_var_builder, trainable_vars, Batch,
     FlowNoise, Fram, FramConfig, LossWeights, ResNet18Trunk, Targets, Variant,
 };
-use fram::train::optim::{backbone_groups, Adam, AdamConfig, BACKBONE_PREFIX};
+use fram::train::{backbone_groups, Adam, AdamConfig, BACKBONE_PREFIX};
 
 const CPU: Device = Device::Cpu;
 

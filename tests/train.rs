@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fram::label::job::{label_file, JobSettings};
-use fram::train::config::ConfigFile;
+use fram::train::ConfigFile;
 
 mod common;
 use common::{fixture, root};

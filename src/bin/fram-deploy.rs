@@ -135,7 +135,7 @@ fn run_sim(a: SimArgs) -> Result<ExitCode> {
         sim.dashboard_addr(),
         e.gripper
     );
-    let stop = fram::train::run::install_signal_flag()?;
+    let stop = fram::train::install_signal_flag()?;
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
@@ -187,7 +187,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
             c.view, e.rtde, e.script, e.gripper
         );
     }
-    let interrupt: Arc<AtomicBool> = fram::train::run::install_signal_flag()?;
+    let interrupt: Arc<AtomicBool> = fram::train::install_signal_flag()?;
     let opts = SessionOptions {
         dry_run: a.dry_run,
         record: a.record.clone(),

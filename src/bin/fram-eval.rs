@@ -12,13 +12,11 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use fram::policy::Policy;
-use fram::sim::collect::{self, CollectOptions, CollectProgress};
-use fram::sim::eval::{self, EvalSettings, Fault, LanguageSource, Progress};
-use fram::sim::plus::{self, Classification, PLUS_IMAGE_SIZE};
-use fram::sim::replay::{self, ReplayOptions};
 use fram::sim::results::{self, EpisodeKey, EpisodeLog, EpisodeRecord, Outcome};
-use fram::sim::suite::Suite;
-use fram::sim::worker::{Flavour, WorkerSetup};
+use fram::sim::{
+    self, Attempt, Classification, CollectOptions, CollectProgress, EvalProgress, EvalSettings,
+    Fault, Flavour, LanguageSource, ReplayOptions, Suite, TaskReport, WorkerSetup, PLUS_IMAGE_SIZE,
+};
 
 #[derive(Parser)]
 #[command(
@@ -243,7 +241,7 @@ struct Bar {
     done: Mutex<(usize, usize)>,
 }
 
-impl Progress for Bar {
+impl EvalProgress for Bar {
     fn started(&self, _worker: usize, _key: &EpisodeKey) {}
 
     fn finished(&self, r: &EpisodeRecord) {
@@ -349,7 +347,7 @@ fn select_episodes(a: &EvalArgs, suite: Suite, setup: &WorkerSetup) -> Result<Se
             .into_iter()
             .map(String::from)
             .collect();
-        let episodes = eval::episode_list(&suites, a.tasks.as_deref(), a.episodes)
+        let episodes = sim::episode_list(&suites, a.tasks.as_deref(), a.episodes)
             .map_err(anyhow::Error::msg)?;
         return Ok(Selection {
             episodes,
@@ -367,7 +365,7 @@ fn select_episodes(a: &EvalArgs, suite: Suite, setup: &WorkerSetup) -> Result<Se
         }
     };
     eprintln!("listing LIBERO-Plus tasks…");
-    let e = plus::list_episodes(
+    let e = sim::list_plus_episodes(
         setup,
         a.plus_suites.as_deref(),
         a.tasks.as_deref(),
@@ -461,7 +459,7 @@ fn run_pending(
         robot_init_qpos: plus,
     };
     let log = Mutex::new(log);
-    let r = eval::run(&policy, setup, &settings, &log, &progress, &stop);
+    let r = sim::evaluate(&policy, setup, &settings, &log, &progress, &stop);
     progress.bar.finish();
     r?;
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -539,7 +537,7 @@ fn replay_cmd(demos: &Path, opts: ReplayOptions, json: bool, sim: &SimArgs) -> R
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} demos {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let report = replay::replay(demos, &opts, &setup, &|total, done, msg| {
+    let report = sim::replay(demos, &opts, &setup, &|total, done, msg| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
         bar.set_message(msg.to_owned());
@@ -610,7 +608,7 @@ impl CollectProgress for CollectBar {
         });
     }
 
-    fn attempt(&self, a: &collect::Attempt, kept: usize) {
+    fn attempt(&self, a: &Attempt, kept: usize) {
         let (ok, n) = {
             let mut c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
             c.1 += 1;
@@ -636,7 +634,7 @@ impl CollectProgress for CollectBar {
         self.bar.set_message(msg);
     }
 
-    fn task_done(&self, r: &collect::TaskReport) {
+    fn task_done(&self, r: &TaskReport) {
         let line = if r.skipped {
             format!(
                 "task {} {}: {} has {} demos already — skipped",
@@ -695,7 +693,7 @@ fn collect_cmd(a: CollectArgs) -> Result<ExitCode> {
         bar,
         counts: Mutex::new((0, 0)),
     };
-    let reports = collect::collect(&opts, &setup, &progress, &stop).with_context(|| {
+    let reports = sim::collect(&opts, &setup, &progress, &stop).with_context(|| {
         format!(
             "collecting {} demos into {}",
             opts.suite,

@@ -9,8 +9,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use fram::model::{param_breakdown, Fram};
-use fram::train::config::ConfigFile;
-use fram::train::run::{install_signal_flag, run, RunOptions};
+use fram::train::{install_signal_flag, run, ConfigFile, RunOptions};
 
 #[derive(Parser)]
 #[command(
@@ -270,7 +269,7 @@ fn device_check(opts: &fram::train::device_check::CheckOptions, out: &Path) -> R
 
 fn plot(run: &Path, out: Option<PathBuf>) -> Result<ExitCode> {
     let out = out.unwrap_or_else(|| run.join("curves.png"));
-    let s = fram::train::plot::plot_metrics(&run.join("metrics.jsonl"), &out)?;
+    let s = fram::train::plot_metrics(&run.join("metrics.jsonl"), &out)?;
     if !s.skipped_lines.is_empty() {
         eprintln!("skipped malformed lines: {:?}", s.skipped_lines);
     }

@@ -77,12 +77,10 @@ pub struct CollectOptions {
 /// One EXPERT reply.
 #[derive(Debug, Clone)]
 pub struct ExpertEpisode {
-    pub seed: u64,
     pub success: bool,
     pub steps: usize,
     /// The expert's last phase (e.g. `retreat`, or where it gave up).
     pub phase: String,
-    pub goal: String,
     pub actions: Vec<[f64; 7]>,
     /// `states[0]`: the settled scene after the seeded reset.
     pub init_state: Vec<f64>,
@@ -140,11 +138,9 @@ pub fn expert_episode(
         }
     }
     Ok(ExpertEpisode {
-        seed,
         success: r.meta_bool("success").map_err(bad)?,
         steps,
         phase: r.meta_str("phase").unwrap_or("").to_owned(),
-        goal: r.meta_str("goal").unwrap_or("").to_owned(),
         actions: acts
             .chunks_exact(7)
             .map(|c| std::array::from_fn(|j| c[j]))

@@ -23,17 +23,6 @@ pub const PLUS_SUITES: [&str; 4] = [
 /// LIBERO-Plus's camera size (its fog noise needs exactly 256 px, glass blur at least 224).
 pub const PLUS_IMAGE_SIZE: usize = 256;
 
-/// The seven perturbation categories (Table II).
-pub const CATEGORIES: [&str; 7] = [
-    "Camera Viewpoints",
-    "Robot Initial States",
-    "Language Instructions",
-    "Light Conditions",
-    "Background Textures",
-    "Sensor Noise",
-    "Objects Layout",
-];
-
 #[derive(Debug, thiserror::Error)]
 pub enum PlusError {
     #[error("{}: {source}", path.display())]
@@ -167,8 +156,8 @@ pub struct PlusEpisodes {
 }
 
 /// The episodes of a LIBERO-Plus run from the simulator: the tasks of `suites` (all of
-/// [`PLUS_SUITES`] when `None`) as one worker lists them, only `task_ids` when given, with their
-/// categories as [`episodes`] gives them.
+/// `PLUS_SUITES` when `None`) as one worker lists them, only `task_ids` when given, with their
+/// categories as `episodes` gives them.
 pub fn list_episodes(
     setup: &crate::sim::worker::WorkerSetup,
     suites: Option<&[String]>,

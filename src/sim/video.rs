@@ -238,16 +238,6 @@ pub enum Format {
     Gif,
 }
 
-impl Format {
-    /// File extension without the dot.
-    pub fn extension(self) -> &'static str {
-        match self {
-            Format::Mp4 => "mp4",
-            Format::Gif => "gif",
-        }
-    }
-}
-
 /// `name` in the directories of `path_var` (a `PATH`-style list), if it is an executable file.
 fn find_in_path(name: &str, path_var: &OsStr) -> Option<PathBuf> {
     std::env::split_paths(path_var)
@@ -450,11 +440,6 @@ impl VideoWriter {
         }
     }
 
-    /// The file [`VideoWriter::finish`] produces.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     /// The container being written.
     pub fn format(&self) -> Format {
         match self.backend {
@@ -464,11 +449,13 @@ impl VideoWriter {
     }
 
     /// Frames pushed so far.
+    #[cfg(test)]
     pub fn frames(&self) -> usize {
         self.frames
     }
 
     /// Frame size, fixed by the first frame.
+    #[cfg(test)]
     pub fn size(&self) -> Option<(u32, u32)> {
         self.size
     }

@@ -223,7 +223,7 @@ pub struct RobotFrame {
 }
 
 impl RobotFrame {
-    /// s_t exactly as in the label files (see [`crate::geometry::layout::state_vector`]).
+    /// s_t exactly as in the label files (see `crate::geometry::layout::state_vector`).
     pub fn state(
         &self,
         world_from_base: &Isometry3<f64>,
@@ -254,7 +254,7 @@ pub struct Obs {
     pub done: bool,
     pub sim_s: f64,
     pub render_s: f64,
-    /// Upright images per camera of [`CAMERAS`] (empty when not rendered), one per frame.
+    /// Upright images per camera of `CAMERAS` (empty when not rendered), one per frame.
     pub images: Vec<Vec<RgbImage>>,
     pub robot: Vec<RobotFrame>,
     pub reward: Vec<f64>,
