@@ -11,10 +11,10 @@ use std::sync::Arc;
 
 use fram::data::recording_layout::Layout;
 use fram::policy::{build_from_file, Policy};
-use fram::robot::camera::{FrameSource, McapReplay};
-use fram::robot::deploy_config::DeployConfig;
-use fram::robot::session::{self, percentiles, SessionOptions, SessionSetup};
-use fram::robot::sim_controller::SimController;
+use fram::robot::{
+    percentiles, run_session, DeployConfig, FrameSource, McapReplay, SessionOptions, SessionSetup,
+    SimController,
+};
 use fram::train::ConfigFile;
 
 #[path = "../tests/common/mod.rs"]
@@ -80,7 +80,7 @@ fn run(label: &str, model_config: &Path, replay: &Path, out: &mut String) {
         ..SessionOptions::default()
     };
     let report =
-        session::run(&setup, cameras, &opts, Arc::new(AtomicBool::new(false))).expect("session");
+        run_session(&setup, cameras, &opts, Arc::new(AtomicBool::new(false))).expect("session");
     for s in sims {
         s.shutdown();
     }
@@ -108,7 +108,7 @@ fn run(label: &str, model_config: &Path, replay: &Path, out: &mut String) {
 }
 
 fn main() {
-    fram::robot::priority::background_compute_pool().expect("thread pool");
+    fram::robot::background_compute_pool().expect("thread pool");
     let dir = root().join("target/bench");
     std::fs::create_dir_all(&dir).expect("bench dir");
     let replay = dir.join("deploy_cameras.mcap");

@@ -13,7 +13,7 @@ use std::time::Instant;
 use fram::data::recording_layout::{Arm, Layout};
 use fram::ingest::mcap::{label_recording, McapSettings};
 use fram::label::LabelConfig;
-use fram::robot::record::SessionRecorder;
+use fram::robot::SessionRecorder;
 use image::RgbImage;
 
 /// Length of the recording (s).

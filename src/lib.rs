@@ -18,11 +18,17 @@
 //! The binaries in `src/bin/` parse arguments and wire these together. What each module *may*
 //! import is the README's architecture table, which `tests/structure.rs` checks.
 //!
-//! Visibility: the CPU kernels behind the model's layers (`model::{conv, batchnorm, bn_eval,
-//! bcast, pool, rowwise, skinny}`), the simulator bridge's wire format (`sim::protocol`), the
-//! controller simulator's register I/O (`robot::sim_io`) and the TOML plumbing
-//! (`data::toml_file`) are crate-private: they are reached through the layers, the worker and
-//! the config loaders, and can change without breaking users.
+//! Visibility: every top-level module is public. In `geometry`, `util`, `viz`, `model`, `train`,
+//! `sim` and `robot` the submodules are private (`pub(crate)` where another module of the crate
+//! imports through `crate::<module>::<submodule>`), and each module's `mod.rs` re-exports by name
+//! what users need: what the binaries, tests and benches use, and the configs, main structs and
+//! errors of its public signatures (`fram::model::Fram`, `fram::robot::SimController`,
+//! `fram::sim::evaluate`). Four submodules stay public namespaces, because their names read
+//! better qualified: `model::checkpoint`, `train::device_check`, `sim::results` and
+//! `robot::rtde`. `policy` is one file. Everything else (the CPU kernels behind the model's
+//! layers, the simulator bridge's wire format `sim::protocol`, the controller simulator's
+//! register I/O `robot::sim_io`) can change without breaking users. `data`, `label` and `ingest`
+//! still expose their submodules, except the crate-private TOML plumbing (`data::toml_file`).
 pub mod data;
 pub mod geometry;
 pub mod ingest;

@@ -8,8 +8,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use fram::data::mcap_reader::Recording;
-use fram::robot::sim_controller::SimController;
-use fram::robot::ProgramStatus;
+use fram::robot::{ProgramStatus, SimController};
 
 /// Sessions are real-time: on a 2-core machine two at once (each with inference, and simulators
 /// in this process) starve each other's command streams, so the tests here take turns.
@@ -398,8 +397,8 @@ fn sim_controller_serves_rtde_until_ctrl_c() {
         .and_then(|r| r.split(',').next())
         .and_then(|a| a.parse().ok())
         .unwrap_or_else(|| panic!("no RTDE address in {line:?}"));
-    let mut c = fram::robot::rtde_client::RtdeClient::connect(addr, Duration::from_secs(3))
-        .expect("RTDE connects");
+    let mut c =
+        fram::robot::RtdeClient::connect(addr, Duration::from_secs(3)).expect("RTDE connects");
     assert_eq!(c.controller_version().to_string(), "5.11.1.108");
     c.setup_outputs(&["timestamp", "actual_q"], 125.0)
         .expect("outputs");
@@ -407,8 +406,7 @@ fn sim_controller_serves_rtde_until_ctrl_c() {
     let mut n = 0;
     let t = Instant::now();
     while n < 20 {
-        if let Ok(fram::robot::rtde_client::Received::Data { .. }) = c.recv(Duration::from_secs(1))
-        {
+        if let Ok(fram::robot::Received::Data { .. }) = c.recv(Duration::from_secs(1)) {
             n += 1;
         }
         assert!(t.elapsed() < Duration::from_secs(5));

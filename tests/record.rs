@@ -11,7 +11,7 @@ use fram::data::labels_file::LabelReader;
 use fram::data::mcap_reader::Recording;
 use fram::data::recording_layout::{Arm, Layout};
 use fram::geometry::{Ur5e, UR_JOINTS};
-use fram::robot::record::{SessionRecorder, EVENTS_TOPIC};
+use fram::robot::{SessionRecorder, EVENTS_TOPIC};
 use image::RgbImage;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 

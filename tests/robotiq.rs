@@ -5,7 +5,7 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use fram::robot::robotiq::{
+use fram::robot::{
     closed_from_action, Gripper, GripperError, GripperStatus, ObjectStatus, RobotiqSim,
 };
 
@@ -15,7 +15,7 @@ fn loopback() -> SocketAddr {
     "127.0.0.1:0".parse().expect("loopback address")
 }
 
-fn sim() -> fram::robot::robotiq::RobotiqSimHandle {
+fn sim() -> fram::robot::RobotiqSimHandle {
     RobotiqSim::spawn(loopback()).expect("simulator starts")
 }
 

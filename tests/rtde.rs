@@ -12,8 +12,9 @@ use fram::robot::rtde::{
     decode, encode, ControllerVersion, Direction, Packet, RecipeBook, RtdeError, TextLevel, Value,
     VarType,
 };
-use fram::robot::rtde_client::{Received, RtdeClient};
-use fram::robot::rtde_server::{RtdeBackend, RtdeServer, ServerHandle, DEFAULT_MAX_FREQUENCY};
+use fram::robot::{
+    Received, RtdeBackend, RtdeClient, RtdeServer, ServerHandle, DEFAULT_MAX_FREQUENCY,
+};
 
 const T: Duration = Duration::from_secs(2);
 

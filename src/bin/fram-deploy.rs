@@ -11,10 +11,10 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use fram::data::recording_layout::{Arm, Layout};
 use fram::policy::Policy;
-use fram::robot::camera::{FrameSource, McapReplay, V4l2Camera};
-use fram::robot::deploy_config::DeployConfig;
-use fram::robot::session::{self, percentiles, Endpoints, SessionOptions, StopCause};
-use fram::robot::sim_controller::{SimController, SimControllerConfig};
+use fram::robot::{
+    percentiles, run_session, DeployConfig, Endpoints, FrameSource, McapReplay, SessionOptions,
+    SessionReport, SessionSetup, SimController, SimControllerConfig, StopCause, V4l2Camera,
+};
 
 #[derive(Parser)]
 #[command(
@@ -174,8 +174,8 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
         .instruction
         .clone()
         .unwrap_or_else(|| layout.instruction.clone());
-    // Inference runs below the servo threads' priority (see fram::robot::priority).
-    fram::robot::priority::background_compute_pool().context("setting up the inference threads")?;
+    // Inference runs below the servo threads' priority (see fram::robot::background_compute_pool).
+    fram::robot::background_compute_pool().context("setting up the inference threads")?;
     let policy = Policy::from_checkpoint(checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading {}", checkpoint.display()))?;
 
@@ -196,7 +196,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
     if a.dry_run {
         eprintln!("dry run: no servo program, no register writes, no gripper commands");
     }
-    let setup = session::SessionSetup {
+    let setup = SessionSetup {
         cfg: &cfg,
         arms: &arms,
         instruction: &instruction,
@@ -204,7 +204,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
         policy: &policy,
         endpoints: &endpoints,
     };
-    let report = session::run(&setup, cameras, &opts, interrupt)?;
+    let report = run_session(&setup, cameras, &opts, interrupt)?;
     for s in sims {
         s.shutdown();
     }
@@ -295,7 +295,7 @@ fn controllers(
 }
 
 /// The session's timing and safety figures.
-fn print_report(report: &session::SessionReport, cfg: &DeployConfig) {
+fn print_report(report: &SessionReport, cfg: &DeployConfig) {
     let ms = |x: f64| x * 1e3;
     println!("chunks: {}", report.chunks);
     if let Some((p50, p99)) = percentiles(&report.inference_s) {

@@ -28,38 +28,19 @@ use crate::robot::{
     Command, ProgramStatus, COMMAND_REGISTER, SEQUENCE_REGISTER, STATUS_REGISTER, TARGET_REGISTER,
 };
 
-/// RTDE `robot_mode`.
-pub const ROBOT_MODE_NO_CONTROLLER: i32 = -1;
-pub const ROBOT_MODE_DISCONNECTED: i32 = 0;
-pub const ROBOT_MODE_CONFIRM_SAFETY: i32 = 1;
-pub const ROBOT_MODE_BOOTING: i32 = 2;
+/// RTDE `robot_mode` (the values the simulated arm takes).
 pub const ROBOT_MODE_POWER_OFF: i32 = 3;
-pub const ROBOT_MODE_POWER_ON: i32 = 4;
 pub const ROBOT_MODE_IDLE: i32 = 5;
-pub const ROBOT_MODE_BACKDRIVE: i32 = 6;
 pub const ROBOT_MODE_RUNNING: i32 = 7;
-pub const ROBOT_MODE_UPDATING_FIRMWARE: i32 = 8;
 
-/// RTDE `safety_status`.
+/// RTDE `safety_status` (the values the simulated arm takes).
 pub const SAFETY_STATUS_NORMAL: i32 = 1;
 pub const SAFETY_STATUS_REDUCED: i32 = 2;
 pub const SAFETY_STATUS_PROTECTIVE_STOP: i32 = 3;
-pub const SAFETY_STATUS_RECOVERY: i32 = 4;
-pub const SAFETY_STATUS_SAFEGUARD_STOP: i32 = 5;
-pub const SAFETY_STATUS_SYSTEM_EMERGENCY_STOP: i32 = 6;
-pub const SAFETY_STATUS_ROBOT_EMERGENCY_STOP: i32 = 7;
-pub const SAFETY_STATUS_VIOLATION: i32 = 8;
-pub const SAFETY_STATUS_FAULT: i32 = 9;
-pub const SAFETY_STATUS_AUTOMATIC_MODE_SAFEGUARD_STOP: i32 = 10;
-pub const SAFETY_STATUS_SYSTEM_THREE_POSITION_ENABLING_STOP: i32 = 11;
 
-/// RTDE `runtime_state`.
-pub const RUNTIME_STATE_STOPPING: i32 = 0;
+/// RTDE `runtime_state` (the values the simulated arm takes).
 pub const RUNTIME_STATE_STOPPED: i32 = 1;
 pub const RUNTIME_STATE_PLAYING: i32 = 2;
-pub const RUNTIME_STATE_PAUSING: i32 = 3;
-pub const RUNTIME_STATE_PAUSED: i32 = 4;
-pub const RUNTIME_STATE_RESUMING: i32 = 5;
 
 /// General-purpose registers of each kind (0…47).
 pub const REGISTERS: usize = 48;

@@ -204,6 +204,7 @@ impl ArmPlan {
     }
 
     /// Session time of the last step.
+    #[cfg(test)]
     pub fn end(&self) -> f64 {
         self.t0 + self.poses.len() as f64 * self.step_s
     }

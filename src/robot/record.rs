@@ -508,7 +508,7 @@ impl SessionRecorder {
         self.write(c, stamp_ns, &v)
     }
 
-    /// A frame of arm `arm`'s wrist camera, JPEG-encoded (quality [`JPEG_QUALITY`]).
+    /// A frame of arm `arm`'s wrist camera, JPEG-encoded (quality `JPEG_QUALITY`).
     pub fn image(&self, arm: usize, stamp_ns: i64, image: &RgbImage) -> Result<(), RecordError> {
         let a = self.arm(arm)?;
         let c = &a.image;

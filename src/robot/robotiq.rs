@@ -28,8 +28,6 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// The URCap's port on the controller.
-pub const PORT: u16 = 63352;
 /// Requested position of a closed gripper.
 pub const CLOSED: u8 = 255;
 /// Requested position of an open gripper.

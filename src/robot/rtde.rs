@@ -1,5 +1,5 @@
 //! The RTDE protocol (version 2) codec: packets, variable types, recipes and data packages.
-//! No I/O here; [`super::rtde_client`] and [`super::rtde_server`] move the bytes.
+//! No I/O here; [`super::RtdeClient`] and [`super::RtdeServer`] move the bytes.
 //!
 //! Every packet is `u16 size | u8 type | payload`, big-endian, where `size` counts the 3-byte
 //! header too. The same type byte is a request when it travels to the controller and a reply

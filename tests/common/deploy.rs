@@ -2,7 +2,7 @@
 //! and its arms at UR controller simulators on loopback, for the deploy tests and benchmark.
 use std::path::Path;
 
-use fram::robot::sim_controller::{SimController, SimControllerConfig};
+use fram::robot::{SimController, SimControllerConfig};
 
 /// A UR controller simulator on free loopback ports.
 pub fn sim() -> SimController {
