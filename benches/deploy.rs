@@ -11,11 +11,11 @@ use std::sync::Arc;
 
 use fram::data::recording_layout::Layout;
 use fram::policy::{build_from_file, Policy};
-use fram::robot::camera::{FrameSource, McapReplay};
-use fram::robot::deploy_config::DeployConfig;
-use fram::robot::session::{self, percentiles, SessionOptions, SessionSetup};
-use fram::robot::sim_controller::SimController;
-use fram::train::config::ConfigFile;
+use fram::robot::{
+    percentiles, run_session, DeployConfig, FrameSource, McapReplay, SessionOptions, SessionSetup,
+    SimController,
+};
+use fram::train::ConfigFile;
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -39,8 +39,7 @@ fn policy(config: &Path) -> Policy {
     let dev = candle_core::Device::Cpu;
     let (model, varmap, enc) = build_from_file(&cfg.model, &cfg.weights, 0, &dev).expect("model");
     // Random weights: no data statistics to scale by.
-    let norm =
-        fram::model::normalize::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
+    let norm = fram::model::Normalization::identity(cfg.model.action_dim, cfg.model.state_dim);
     Policy::new(model, varmap, enc, dev, norm).expect("policy")
 }
 
@@ -81,7 +80,7 @@ fn run(label: &str, model_config: &Path, replay: &Path, out: &mut String) {
         ..SessionOptions::default()
     };
     let report =
-        session::run(&setup, cameras, &opts, Arc::new(AtomicBool::new(false))).expect("session");
+        run_session(&setup, cameras, &opts, Arc::new(AtomicBool::new(false))).expect("session");
     for s in sims {
         s.shutdown();
     }
@@ -109,7 +108,7 @@ fn run(label: &str, model_config: &Path, replay: &Path, out: &mut String) {
 }
 
 fn main() {
-    fram::robot::priority::background_compute_pool().expect("thread pool");
+    fram::robot::background_compute_pool().expect("thread pool");
     let dir = root().join("target/bench");
     std::fs::create_dir_all(&dir).expect("bench dir");
     let replay = dir.join("deploy_cameras.mcap");

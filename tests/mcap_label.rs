@@ -12,9 +12,7 @@ use fram::data::robot_demos;
 use fram::data::robot_demos::RobotDemosFile;
 use fram::data::ros_msg::{schemas, MsgRegistry};
 use fram::data::DemoSource;
-use fram::geometry::camera::{Camera, Lens};
-use fram::geometry::distortion::CameraModel;
-use fram::geometry::Ur5e;
+use fram::geometry::{Camera, CameraModel, Lens, Ur5e};
 use nalgebra::Point3;
 
 const FPS: f64 = 30.0;
@@ -230,7 +228,7 @@ fn write_recording(path: &Path, faults: Faults) {
                 let mut v = js.value();
                 set_stamp(&mut v, t);
                 let q = joints(arm, i as f64 / (2.0 * FPS));
-                let names = fram::geometry::ur5e::UR_JOINTS
+                let names = fram::geometry::UR_JOINTS
                     .iter()
                     .map(|n| Value::from(format!("{side}_{n}")))
                     .collect();

@@ -12,8 +12,9 @@ use fram::robot::rtde::{
     decode, encode, ControllerVersion, Direction, Packet, RecipeBook, RtdeError, TextLevel, Value,
     VarType,
 };
-use fram::robot::rtde_client::{Received, RtdeClient};
-use fram::robot::rtde_server::{RtdeBackend, RtdeServer, ServerHandle, DEFAULT_MAX_FREQUENCY};
+use fram::robot::{
+    Received, RtdeBackend, RtdeClient, RtdeServer, ServerHandle, DEFAULT_MAX_FREQUENCY,
+};
 
 const T: Duration = Duration::from_secs(2);
 
@@ -564,7 +565,7 @@ fn fault_malformed_gives_malformed_then_recovers() {
 #[test]
 fn server_survives_malformed_clients() {
     let (s, toy) = server();
-    let mut rng = fram::util::rng::SplitMix64::new(7);
+    let mut rng = fram::util::SplitMix64::new(7);
     let mut garbage: Vec<Vec<u8>> = vec![
         vec![0, 2, b'V'],                   // size below the header
         vec![0, 3, b'R'],                   // unknown type

@@ -11,10 +11,10 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use fram::data::recording_layout::{Arm, Layout};
 use fram::policy::Policy;
-use fram::robot::camera::{FrameSource, McapReplay, V4l2Camera};
-use fram::robot::deploy_config::DeployConfig;
-use fram::robot::session::{self, percentiles, Endpoints, SessionOptions, StopCause};
-use fram::robot::sim_controller::{SimController, SimControllerConfig};
+use fram::robot::{
+    percentiles, run_session, DeployConfig, Endpoints, FrameSource, McapReplay, SessionOptions,
+    SessionReport, SessionSetup, SimController, SimControllerConfig, StopCause, V4l2Camera,
+};
 
 #[derive(Parser)]
 #[command(
@@ -96,10 +96,10 @@ struct SimArgs {
 
 fn main() -> ExitCode {
     // Before any thread starts: candle's thread count from the environment, not from
-    // /proc/cpuinfo on every matmul (see model::threads).
-    fram::model::threads::fix_thread_count();
-    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::heap).
-    fram::model::heap::keep_freed_memory();
+    // /proc/cpuinfo on every matmul (see model::fix_thread_count).
+    fram::model::fix_thread_count();
+    // Tensor buffers are reused instead of mmapped and page-faulted afresh (see model::keep_freed_memory).
+    fram::model::keep_freed_memory();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::SimController(a)) => run_sim(a),
@@ -135,7 +135,7 @@ fn run_sim(a: SimArgs) -> Result<ExitCode> {
         sim.dashboard_addr(),
         e.gripper
     );
-    let stop = fram::train::run::install_signal_flag()?;
+    let stop = fram::train::install_signal_flag()?;
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
@@ -174,8 +174,8 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
         .instruction
         .clone()
         .unwrap_or_else(|| layout.instruction.clone());
-    // Inference runs below the servo threads' priority (see fram::robot::priority).
-    fram::robot::priority::background_compute_pool().context("setting up the inference threads")?;
+    // Inference runs below the servo threads' priority (see fram::robot::background_compute_pool).
+    fram::robot::background_compute_pool().context("setting up the inference threads")?;
     let policy = Policy::from_checkpoint(checkpoint, &candle_core::Device::Cpu)
         .with_context(|| format!("loading {}", checkpoint.display()))?;
 
@@ -187,7 +187,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
             c.view, e.rtde, e.script, e.gripper
         );
     }
-    let interrupt: Arc<AtomicBool> = fram::train::run::install_signal_flag()?;
+    let interrupt: Arc<AtomicBool> = fram::train::install_signal_flag()?;
     let opts = SessionOptions {
         dry_run: a.dry_run,
         record: a.record.clone(),
@@ -196,7 +196,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
     if a.dry_run {
         eprintln!("dry run: no servo program, no register writes, no gripper commands");
     }
-    let setup = session::SessionSetup {
+    let setup = SessionSetup {
         cfg: &cfg,
         arms: &arms,
         instruction: &instruction,
@@ -204,7 +204,7 @@ fn run_deploy(a: RunArgs) -> Result<ExitCode> {
         policy: &policy,
         endpoints: &endpoints,
     };
-    let report = session::run(&setup, cameras, &opts, interrupt)?;
+    let report = run_session(&setup, cameras, &opts, interrupt)?;
     for s in sims {
         s.shutdown();
     }
@@ -295,7 +295,7 @@ fn controllers(
 }
 
 /// The session's timing and safety figures.
-fn print_report(report: &session::SessionReport, cfg: &DeployConfig) {
+fn print_report(report: &SessionReport, cfg: &DeployConfig) {
     let ms = |x: f64| x * 1e3;
     println!("chunks: {}", report.chunks);
     if let Some((p50, p99)) = percentiles(&report.inference_s) {
