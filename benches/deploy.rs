@@ -9,7 +9,7 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
-use fram::data::recording_layout::Layout;
+use fram::data::Layout;
 use fram::policy::{build_from_file, Policy};
 use fram::robot::{
     percentiles, run_session, DeployConfig, FrameSource, McapReplay, SessionOptions, SessionSetup,

@@ -6,9 +6,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use fram::data::libero::LiberoFile;
-use fram::label::job::{label_file, track_from_poses, JobSettings};
+use fram::data::LiberoFile;
 use fram::label::{label_demo, LabelConfig, RobotNames, Scene};
+use fram::label::{label_file, track_from_poses, JobSettings};
 
 const LIBERO4_FRAMES: f64 = 270_000.0;
 const LIBERO4_DEMOS: f64 = 1_693.0;

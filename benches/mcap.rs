@@ -1,7 +1,7 @@
 //! `fram-label mcap` benchmark: a generated dual-arm recording of realistic size (12 s; per arm
 //! 640×480 JPEG wrist images at 30 Hz, joint states at 125 Hz, gripper and camera info at 30 Hz;
 //! written by fram-deploy's `SessionRecorder` with the shipped layout `configs/ur5e_dual.toml`)
-//! is labelled as `fram-label mcap` does (`ingest::mcap::label_recording`, labels + training
+//! is labelled as `fram-label mcap` does (`ingest::label_recording`, labels + training
 //! data + no previews), best of 3, and the report gives seconds, × real time and MB/s.
 //!
 //! Run with `cargo bench --bench mcap`; the report is printed and written to
@@ -10,8 +10,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use fram::data::recording_layout::{Arm, Layout};
-use fram::ingest::mcap::{label_recording, McapSettings};
+use fram::data::{Arm, Layout};
+use fram::ingest::{label_recording, McapSettings};
 use fram::label::LabelConfig;
 use fram::robot::SessionRecorder;
 use image::RgbImage;

@@ -18,17 +18,18 @@
 //! The binaries in `src/bin/` parse arguments and wire these together. What each module *may*
 //! import is the README's architecture table, which `tests/structure.rs` checks.
 //!
-//! Visibility: every top-level module is public. In `geometry`, `util`, `viz`, `model`, `train`,
-//! `sim` and `robot` the submodules are private (`pub(crate)` where another module of the crate
-//! imports through `crate::<module>::<submodule>`), and each module's `mod.rs` re-exports by name
-//! what users need: what the binaries, tests and benches use, and the configs, main structs and
-//! errors of its public signatures (`fram::model::Fram`, `fram::robot::SimController`,
-//! `fram::sim::evaluate`). Four submodules stay public namespaces, because their names read
-//! better qualified: `model::checkpoint`, `train::device_check`, `sim::results` and
-//! `robot::rtde`. `policy` is one file. Everything else (the CPU kernels behind the model's
-//! layers, the simulator bridge's wire format `sim::protocol`, the controller simulator's
-//! register I/O `robot::sim_io`) can change without breaking users. `data`, `label` and `ingest`
-//! still expose their submodules, except the crate-private TOML plumbing (`data::toml_file`).
+//! Visibility: every top-level module is public; their submodules are private (`pub(crate)`
+//! where another module of the crate imports through `crate::<module>::<submodule>`), and each
+//! module's `mod.rs` re-exports by name what users need: what the binaries, tests and benches
+//! use, and the configs, main structs and errors of its public signatures
+//! (`fram::data::LiberoFile`, `fram::label::label_file`, `fram::model::Fram`,
+//! `fram::robot::SimController`, `fram::sim::evaluate`). A few submodules stay public
+//! namespaces, because their names read better qualified: `model::checkpoint`,
+//! `train::device_check`, `sim::results`, `robot::rtde`, and in `data` the ROS 2 codecs
+//! `cdr`, `ros_msg` and `ros_image` and LIBERO's `task` names. `policy` is one file.
+//! Everything else (the CPU kernels behind the model's layers, the simulator bridge's wire
+//! format `sim::protocol`, the controller simulator's register I/O `robot::sim_io`, the label
+//! spline, the TOML plumbing) can change without breaking users.
 pub mod data;
 pub mod geometry;
 pub mod ingest;

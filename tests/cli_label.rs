@@ -2,7 +2,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use fram::data::labels_file::LabelReader;
+use fram::data::LabelReader;
 
 mod common;
 use common::{fixture, run};

@@ -6,8 +6,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use fram::data::libero::{LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
-use fram::data::libero_writer::DemoRecord;
+use fram::data::DemoRecord;
+use fram::data::{LiberoFile, ObsAlignment, OBS_ALIGNMENT_ATTR};
 
 mod common;
 
@@ -114,7 +114,7 @@ fn the_expert_demo_is_a_libero_file_that_labels_and_is_kept_on_rerun() {
     assert_eq!(names.len(), 2, "{names:?}");
     // It labels like any LIBERO file.
     let labels = tmp.path().join("labels");
-    fram::label::job::label_file(&file, &labels, &Default::default(), &|| {}).expect("labels");
+    fram::label::label_file(&file, &labels, &Default::default(), &|| {}).expect("labels");
 
     // The same command again keeps the finished file.
     let before = std::fs::metadata(&file)

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use fram::data::mcap_reader::Recording;
+use fram::data::Recording;
 use fram::robot::{ProgramStatus, SimController};
 
 /// Sessions are real-time: on a 2-core machine two at once (each with inference, and simulators

@@ -135,7 +135,7 @@ fn replay_out_writes_a_rerendered_libero_file() {
         .args(["--only", "demo_1", "--render", "96"])
         .arg("--out")
         .arg(&dst));
-    let f = fram::data::libero::LiberoFile::open(&dst).expect("written file");
+    let f = fram::data::LiberoFile::open(&dst).expect("written file");
     assert_eq!(f.demo_names(), ["demo_0"]);
     let p = f.read_poses("demo_0").expect("poses");
     // Up to and including the successful step.
@@ -145,7 +145,7 @@ fn replay_out_writes_a_rerendered_libero_file() {
         f.image_size("demo_0", "eye_in_hand").expect("size"),
         (96, 96)
     );
-    let src = fram::data::libero::LiberoFile::open(&fixture()).expect("fixture");
+    let src = fram::data::LiberoFile::open(&fixture()).expect("fixture");
     assert_eq!(
         f.bddl_file_name().expect("bddl"),
         src.bddl_file_name().expect("bddl")
@@ -163,7 +163,7 @@ fn replay_out_writes_a_rerendered_libero_file() {
     }
     // The written file labels like any LIBERO file.
     let labels = tmp.path().join("labels");
-    fram::label::job::label_file(&dst, &labels, &Default::default(), &|| {}).expect("labels");
+    fram::label::label_file(&dst, &labels, &Default::default(), &|| {}).expect("labels");
 }
 
 #[test]
@@ -304,12 +304,12 @@ fn eval_worker_and_replay_writer_give_the_model_identical_inputs_for_one_state()
         .args(["--only", "demo_0", "--render", "64"])
         .arg("--out")
         .arg(&dst));
-    let file = fram::data::libero::LiberoFile::open(&dst).expect("replayed file");
+    let file = fram::data::LiberoFile::open(&dst).expect("replayed file");
     assert_eq!(
         file.obs_alignment("demo_0").expect("alignment"),
-        fram::data::libero::ObsAlignment::BeforeAction
+        fram::data::ObsAlignment::BeforeAction
     );
-    let src = fram::data::libero::LiberoFile::open(&fixture()).expect("fixture");
+    let src = fram::data::LiberoFile::open(&fixture()).expect("fixture");
     let (states, sc) = src.read_states("demo_0").expect("states");
 
     let mut setup = fram::sim::WorkerSetup::locate(None, None).expect("simulator venv");
@@ -323,8 +323,8 @@ fn eval_worker_and_replay_writer_give_the_model_identical_inputs_for_one_state()
     ] {
         let live = obs.last_image(camera).expect("rendered view");
         let stored = file.read_frame("demo_0", view, 0).expect("frame");
-        let a = fram::data::batch::image_to_chw(live, S);
-        let b = fram::data::batch::image_to_chw(&stored, S);
+        let a = fram::data::image_to_chw(live, S);
+        let b = fram::data::image_to_chw(&stored, S);
         assert_eq!(a.len(), 3 * S * S);
         let max = a
             .iter()

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use nalgebra::Vector3;
 use serde_json::Value;
 
-use fram::data::libero::LiberoFile;
+use fram::data::LiberoFile;
 use fram::geometry::POINT_DIM;
-use fram::label::job::track_from_poses;
+use fram::label::track_from_poses;
 use fram::label::{label_demo, LabelConfig, RobotNames, Scene};
 
 mod common;
@@ -43,7 +43,7 @@ fn ref_uvd(p: &Value, w: f64, h: f64) -> (f64, f64, f64) {
 
 struct Demo {
     name: String,
-    poses: fram::data::libero::DemoPoses,
+    poses: fram::data::DemoPoses,
     scene: Scene,
 }
 
@@ -123,7 +123,7 @@ fn labels_start_at_reference_and_end_at_interval_end() {
         let track = track_from_poses(&d.poses);
         let labels = label_demo(&d.name, &track, &d.scene, &cfg).expect("labels");
         // Switches recorded by the fixture match ours.
-        let ours = fram::label::subtask::switch_frames(&track.gripper_cmd);
+        let ours = fram::label::switch_frames(&track.gripper_cmd);
         let theirs: Vec<usize> = rd["gripper_switches"]
             .as_array()
             .expect("switches")

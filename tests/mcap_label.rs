@@ -6,12 +6,11 @@
 use std::path::{Path, PathBuf};
 
 use fram::data::cdr::{self, Value};
-use fram::data::labels_file::LabelReader;
-use fram::data::mcap_reader::testing::{ChunkCompression, RecordingWriter, WriterOptions};
-use fram::data::robot_demos;
-use fram::data::robot_demos::RobotDemosFile;
+use fram::data::mcap_testing::{ChunkCompression, RecordingWriter, WriterOptions};
 use fram::data::ros_msg::{schemas, MsgRegistry};
 use fram::data::DemoSource;
+use fram::data::LabelReader;
+use fram::data::RobotDemosFile;
 use fram::geometry::{Camera, CameraModel, Lens, Ur5e};
 use nalgebra::Point3;
 
@@ -388,15 +387,14 @@ fn check_against_geometry(out: &Path, stem: &str, layout: &Path) -> (usize, [usi
     let src = RobotDemosFile::open(&out.join(format!("{stem}.hdf5"))).expect("demos");
     assert_eq!(
         src.format().expect("format").as_deref(),
-        Some(robot_demos::FORMAT)
+        Some(fram::data::ROBOT_DEMOS_FORMAT)
     );
     assert_eq!(
         src.language_instruction().expect("instruction"),
         INSTRUCTION
     );
 
-    let (layout_cfg, arms) =
-        fram::data::recording_layout::Layout::load(layout).expect("layout parses");
+    let (layout_cfg, arms) = fram::data::Layout::load(layout).expect("layout parses");
     let lens = CameraModel::from_camera_info(IMG_W as usize, IMG_H as usize, "plumb_bob", &D, &K)
         .expect("camera")
         .centre_square(layout_cfg.image_size)
@@ -691,10 +689,10 @@ fn fram_train_trains_on_the_labelled_recording() {
     // After normalisation every motion dimension of both arms is at unit scale (raw UR5e
     // actions are ≈ 1e-3 m or rad per frame); the grippers stay ±1.
     let views = vec!["left_wrist".to_string(), "right_wrist".to_string()];
-    let ds = fram::data::dataset::Dataset::open(
+    let ds = fram::data::Dataset::open(
         std::slice::from_ref(&data),
         None,
-        &fram::data::dataset::Expect {
+        &fram::data::Expect {
             k: 16,
             horizon: 16,
             views: &views,

@@ -4,9 +4,9 @@
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 
-use fram::data::dataset::{Dataset, Expect, SampleRef};
-use fram::data::libero::LiberoFile;
-use fram::label::job::{label_file, JobSettings};
+use fram::data::LiberoFile;
+use fram::data::{Dataset, Expect, SampleRef};
+use fram::label::{label_file, JobSettings};
 use fram::model::checkpoint::{self, WeightSourceSpec};
 use fram::model::{
     is_buffer, seeded_var_builder, toy_text_encoder, FlowNoise, Fram, FramConfig, LossWeights,

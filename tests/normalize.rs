@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use fram::data::dataset::{Dataset, Expect};
+use fram::data::{Dataset, Expect};
 use fram::model::FramConfig;
 
 mod common;
@@ -118,7 +118,7 @@ fn libero_actions_train_at_unit_scale_and_come_back_in_robot_units() {
 
     let policy =
         fram::policy::Policy::from_checkpoint(&ckpt, &candle_core::Device::Cpu).expect("policy");
-    let file = fram::data::libero::LiberoFile::open(
+    let file = fram::data::LiberoFile::open(
         &root().join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5"),
     )
     .expect("fixture");
@@ -126,10 +126,9 @@ fn libero_actions_train_at_unit_scale_and_come_back_in_robot_units() {
         .iter()
         .map(|v| file.read_frame("demo_0", v, 10).expect("frame"))
         .collect();
-    let labels_file = fram::data::labels_file::LabelReader::open(
-        &labels.join("libero_spatial_task0_demo.labels.hdf5"),
-    )
-    .expect("labels");
+    let labels_file =
+        fram::data::LabelReader::open(&labels.join("libero_spatial_task0_demo.labels.hdf5"))
+            .expect("labels");
     let state = labels_file.read_demo("demo_0").expect("demo").state[100..110].to_vec();
     let out = policy
         .act(
@@ -174,13 +173,13 @@ fn libero_actions_train_at_unit_scale_and_come_back_in_robot_units() {
 
 #[test]
 fn the_bundled_sample_is_recognised_as_observed_before_each_action() {
-    let file = fram::data::libero::LiberoFile::open(
+    let file = fram::data::LiberoFile::open(
         &root().join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5"),
     )
     .expect("fixture");
     // The fixture renders obs[t] from states[t] (its README); official files are one step later.
     assert_eq!(
         file.obs_alignment("demo_0").expect("alignment"),
-        fram::data::libero::ObsAlignment::BeforeAction
+        fram::data::ObsAlignment::BeforeAction
     );
 }

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Arc;
 
-use fram::data::labels_file::LabelReader;
-use fram::data::mcap_reader::Recording;
-use fram::data::recording_layout::{Arm, Layout};
+use fram::data::LabelReader;
+use fram::data::Recording;
+use fram::data::{Arm, Layout};
 use fram::geometry::{Ur5e, UR_JOINTS};
 use fram::robot::{SessionRecorder, EVENTS_TOPIC};
 use image::RgbImage;

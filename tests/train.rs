@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use fram::label::job::{label_file, JobSettings};
+use fram::label::{label_file, JobSettings};
 use fram::train::ConfigFile;
 
 mod common;

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use fram::data::recording_layout::{Arm, Layout};
+use fram::data::{Arm, Layout};
 use fram::policy::Policy;
 use fram::robot::{
     percentiles, run_session, DeployConfig, Endpoints, FrameSource, McapReplay, SessionOptions,

@@ -189,7 +189,7 @@ struct CollectArgs {
 
 fn main() -> ExitCode {
     // Before any thread starts (see data::startup).
-    fram::data::startup::prepare_process();
+    fram::data::prepare_process();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Replay {

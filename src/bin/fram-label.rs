@@ -6,13 +6,10 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use fram::data::labels_file::{staleness, LabelReader};
-use fram::data::open_demo_file;
-use fram::data::recording_layout::Layout;
+use fram::data::{open_demo_file, staleness, LabelReader, Layout};
 use fram::geometry::Validity;
-use fram::ingest::mcap;
-use fram::label::job::{self, JobSettings};
-use fram::label::{preview, LabelConfig};
+use fram::ingest;
+use fram::label::{self, JobSettings, LabelConfig};
 
 #[derive(Parser)]
 #[command(
@@ -162,11 +159,11 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
         previews: a.gen.preview,
         ..JobSettings::default()
     };
-    let inputs = fram::data::files::collect_inputs(&a.inputs)?;
-    fram::data::files::check_collisions(&inputs, &a.out)?;
+    let inputs = fram::data::collect_inputs(&a.inputs)?;
+    fram::data::check_collisions(&inputs, &a.out)?;
     let total: usize = inputs
         .iter()
-        .map(|i| job::count_demos(i).unwrap_or(0))
+        .map(|i| label::count_demos(i).unwrap_or(0))
         .sum();
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -185,7 +182,7 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default(),
         );
-        match job::label_file(input, &a.out, &settings, &|| bar.inc(1)) {
+        match label::label_file(input, &a.out, &settings, &|| bar.inc(1)) {
             Ok(s) => {
                 demos += s.labels.demos;
                 frames += s.labels.frames;
@@ -230,12 +227,12 @@ fn run_libero(a: LiberoArgs) -> Result<ExitCode> {
 }
 
 fn run_mcap(a: McapArgs) -> Result<ExitCode> {
-    let settings = mcap::McapSettings {
+    let settings = ingest::McapSettings {
         cfg: a.gen.config()?,
         previews: a.gen.preview,
     };
     let (layout, arms) = Layout::load(&a.layout)?;
-    let inputs = mcap::collect_recordings(&a.inputs, &a.out)?;
+    let inputs = ingest::collect_recordings(&a.inputs, &a.out)?;
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template(
@@ -250,15 +247,15 @@ fn run_mcap(a: McapArgs) -> Result<ExitCode> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let progress = |stage: mcap::Stage, done: u64, total: u64| {
+        let progress = |stage: ingest::Stage, done: u64, total: u64| {
             bar.set_length(total);
             bar.set_position(done);
             bar.set_message(match stage {
-                mcap::Stage::Scan => format!("messages of {name}"),
-                mcap::Stage::Images => format!("images of {name}"),
+                ingest::Stage::Scan => format!("messages of {name}"),
+                ingest::Stage::Images => format!("images of {name}"),
             });
         };
-        match mcap::label_recording(
+        match ingest::label_recording(
             input, &a.layout, &layout, &arms, &a.out, &settings, &progress,
         ) {
             Ok(s) => {
@@ -423,7 +420,7 @@ fn run_inspect(a: InspectArgs) -> Result<ExitCode> {
         );
     }
     let src = open_demo_file(&source)?;
-    let img = preview::render_frame(src.as_ref(), &labels, &h, a.frame)?;
+    let img = label::render_frame(src.as_ref(), &labels, &h, a.frame)?;
     fram::viz::save_png(&img, out)?;
     println!("wrote {}", out.display());
     Ok(ExitCode::SUCCESS)

@@ -122,7 +122,7 @@ enum Cmd {
 
 fn main() -> ExitCode {
     // Before any thread starts (see data::startup).
-    fram::data::startup::prepare_process();
+    fram::data::prepare_process();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Params { config }) => params(&config),
@@ -291,10 +291,10 @@ fn init(config: &Path, out: &Path, seed: u64, identity: bool) -> Result<ExitCode
             None,
         )
     } else {
-        let ds = fram::data::dataset::Dataset::open(
+        let ds = fram::data::Dataset::open(
             &file.data.demos,
             file.data.labels.as_deref(),
-            &fram::data::dataset::Expect {
+            &fram::data::Expect {
                 k: m.k,
                 horizon: m.horizon,
                 views: &m.views,

@@ -105,6 +105,7 @@ pub struct ViewAug {
     pub saturation: f32,
 }
 
+#[cfg(test)]
 impl ViewAug {
     /// The identity: no shift, unit factors.
     pub fn identity() -> Self {

@@ -1,25 +1,54 @@
 //! Readers and writers for demonstration data and the label file.
-pub mod augment;
-pub mod batch;
+pub(crate) mod augment;
+pub(crate) mod batch;
 pub mod cdr;
-pub mod dataset;
-pub mod demo_source;
-pub mod files;
-pub mod labels_file;
-pub mod libero;
-pub mod libero_writer;
-pub mod mcap_reader;
-pub mod mcap_writer;
-pub mod recording_layout;
-pub mod resize;
-pub mod robot_demos;
+pub(crate) mod dataset;
+mod demo_source;
+pub(crate) mod files;
+pub(crate) mod labels_file;
+pub(crate) mod libero;
+pub(crate) mod libero_writer;
+pub(crate) mod mcap_reader;
+pub(crate) mod mcap_writer;
+pub(crate) mod recording_layout;
+pub(crate) mod resize;
+pub(crate) mod robot_demos;
 pub mod ros_image;
 pub mod ros_msg;
-pub mod startup;
+pub(crate) mod startup;
 pub mod task;
 pub(crate) mod toml_file;
 
+// Demo files: LIBERO's, the robot demo files of `fram-label mcap`, and the trait over both.
 pub use demo_source::{open_demo_file, DemoActions, DemoSource};
+pub use libero::{DataError, DemoPoses, LiberoFile, ObsAlignment, RawImages, OBS_ALIGNMENT_ATTR};
+pub use libero_writer::{DemoRecord, LiberoWriter};
+pub use robot_demos::{
+    FileInfo, RobotDemo, RobotDemosFile, RobotDemosWriter, FORMAT as ROBOT_DEMOS_FORMAT,
+};
+// The label file (`fram-labels/1`).
+pub use labels_file::{
+    staleness, DemoLabels, LabelHeader, LabelReader, LabelWriter, ViewLabels,
+    FORMAT as LABELS_FORMAT,
+};
+// Inputs and outputs of the jobs: collecting files, naming outputs.
+pub use files::{check_collisions, collect_inputs, output_path, FilesError};
+// The training data: the dataset, its batches and their augmentation.
+pub use augment::{AugmentConfig, InvalidAugmentConfig};
+pub use batch::{image_to_chw, BatchData};
+pub use dataset::{demo_files, Dataset, DatasetError, Expect, SampleRef};
+// ROS 2 recordings: the MCAP reader and writer, the recording layout. `cdr`, `ros_msg` and
+// `ros_image` stay namespaces (`cdr::{encode, decode, Value}`, `ros_msg::schemas`,
+// `ros_image::decode_compressed`), as does `task` (LIBERO's task names and language).
+pub use mcap_reader::{
+    testing as mcap_testing, McapError, Message, ReadReport, Recording, Truncation,
+};
+pub use mcap_writer::{ChunkCompression, McapWriteError, McapWriter, WriterOptions};
+pub use recording_layout::{
+    Arm, ArmSpec, CameraSpec, GripperSpec, GripperType, Layout, LayoutError, PoseSpec, Resample,
+};
+// The process set-up of the binaries that run tensor work on data files.
+pub use startup::prepare_process;
 
 /// Turn off HDF5's advisory file locking for this process (unless the user set
 /// `HDF5_USE_FILE_LOCKING` already). Our writers never expose partial files (temporary name +

@@ -5,5 +5,12 @@
 //!
 //! Dependencies point one way: `ingest` uses `label`, `data` and `geometry`; nothing below it
 //! uses `ingest`.
-pub mod mcap;
-pub mod ur_track;
+//!
+//! Both submodules are crate-private; the `fram-label mcap` job is re-exported here.
+pub(crate) mod mcap;
+pub(crate) mod ur_track;
+
+pub use mcap::{
+    collect_recordings, label_recording, output_paths, Dropped, McapJobError, McapSettings,
+    McapSummary, Stage,
+};

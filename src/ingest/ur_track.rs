@@ -6,7 +6,6 @@
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
 use crate::geometry::rotation::to_axis_angle;
-use crate::geometry::Ur5e;
 use crate::label::EeTrack;
 
 /// Samples of one signal: (time ns, value), in time order.
@@ -104,9 +103,11 @@ pub fn segments(ok: &[bool], min_len: usize) -> Vec<std::ops::Range<usize>> {
 
 /// One arm's track in the world frame: the TCP position (EE origin) and the flange orientation
 /// (the frame the orientation labels and the state use), from joint vectors by forward
-/// kinematics; the gripper command in ±1 (+1 closed) and the opening (m).
+/// kinematics; the gripper command in ±1 (+1 closed) and the opening (m). (The job takes
+/// [`flange_track`] directly; this is its joint-space form for the tests.)
+#[cfg(test)]
 pub fn arm_track(
-    robot: &Ur5e,
+    robot: &crate::geometry::Ur5e,
     world_from_base: &Isometry3<f64>,
     joints: &[[f64; 6]],
     closed: &[bool],
@@ -122,7 +123,7 @@ pub fn arm_track(
     )
 }
 
-/// [`arm_track`] from flange poses in the arm's base frame (from joints or from recorded TCP
+/// One arm's track in the world frame from flange poses in the arm's base frame (from joints or from recorded TCP
 /// poses) and the flange → TCP offset.
 pub fn flange_track(
     world_from_base: &Isometry3<f64>,
@@ -181,6 +182,7 @@ pub fn arm_actions(track: &EeTrack, world_from_base: &Isometry3<f64>) -> Vec<[f6
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Ur5e;
 
     const MS: i64 = 1_000_000;
 

@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 use nalgebra::{UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
-use crate::data::demo_source::DemoSource;
 use crate::data::files::{combine_hashes, output_path, FilesError};
 use crate::data::labels_file::{source_stats, DemoLabels, LabelHeader, LabelWriter, FORMAT};
-use crate::data::libero::{DataError, DemoPoses, LiberoFile};
+use crate::data::libero::{pose_hash_hex, DataError, DemoPoses, LiberoFile};
+use crate::data::DemoSource;
 use crate::geometry::{rotation::from_axis_angle, MjcfError};
 use crate::label::preview;
 use crate::label::{label_demo, EeTrack, LabelConfig, LabelError, RobotNames, Scene};
@@ -208,7 +208,7 @@ pub fn label_header(
         source_path: abs.display().to_string(),
         source_bytes,
         source_mtime,
-        source_pose_hash: format!("{pose_hash:016x}"),
+        source_pose_hash: pose_hash_hex(pose_hash),
         d_min: cfg.validity.d_min,
         max_off_axis_deg: cfg.validity.max_off_axis_deg,
         knot_spacing: cfg.knot_spacing,

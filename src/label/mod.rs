@@ -9,11 +9,16 @@
 //! offsets of the projected tips of the EE x, y and z axes (`axis_length` from the origin).
 //! A point is valid when its origin and its three axis tips are in front of the camera (d > d_min)
 //! and within the off-axis limit; invalid points keep their computed values.
-pub mod job;
-pub mod preview;
-pub mod scene;
-pub mod spline;
-pub mod subtask;
+//!
+//! The submodules are crate-private; what users need is re-exported here: the generator
+//! ([`label_demo`], [`LabelConfig`], [`Scene`]), the `fram-label libero` job ([`label_file`]) and
+//! the one label writer both jobs use ([`write_label_file`]), the previews, and e(t)'s gripper
+//! switches.
+pub(crate) mod job;
+pub(crate) mod preview;
+pub(crate) mod scene;
+pub(crate) mod spline;
+pub(crate) mod subtask;
 
 use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
@@ -21,8 +26,15 @@ use rayon::prelude::*;
 use crate::data::labels_file::{DemoLabels, ViewLabels};
 use crate::geometry::rotation::interpolate_quaternions;
 use crate::geometry::Validity;
-pub use scene::{RobotNames, Scene, ViewCamera, ViewMount};
-use spline::{PiecewiseCubic, SplineError};
+pub use job::{
+    count_demos, label_file, label_header, track_from_poses, write_label_file, FileSummary,
+    JobError, JobSettings, LabelledFile,
+};
+pub use preview::{render_frame, write_previews};
+pub use scene::{camera_for_view, RobotNames, Scene, ViewCamera, ViewMount};
+use spline::PiecewiseCubic;
+pub use spline::SplineError;
+pub use subtask::{interval_ends, switch_frames};
 
 use crate::geometry::layout::{state_vector, POINT_DIM, STATE_DIM};
 

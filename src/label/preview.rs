@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 
 use image::{Rgb, RgbImage};
 
-use crate::data::demo_source::DemoSource;
 use crate::data::labels_file::{DemoLabels, LabelHeader};
+use crate::data::DemoSource;
 use crate::geometry::layout::POINT_DIM;
 use crate::label::job::JobError;
 use crate::viz::{render_panel, side_by_side, Panel, Style, TrajPoint};

@@ -206,11 +206,13 @@ impl PiecewiseCubic {
     }
 
     /// First parameter value (`times[0]`).
+    #[cfg(test)]
     pub fn t_start(&self) -> f64 {
         self.t_start
     }
 
     /// Last parameter value (`times[n - 1]`).
+    #[cfg(test)]
     pub fn t_end(&self) -> f64 {
         self.t_end
     }

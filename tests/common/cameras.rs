@@ -4,8 +4,8 @@
 use std::path::Path;
 
 use fram::data::cdr::{self, Value};
-use fram::data::mcap_writer::{ChunkCompression, McapWriter, WriterOptions};
 use fram::data::ros_msg::{schemas, MsgRegistry};
+use fram::data::{ChunkCompression, McapWriter, WriterOptions};
 
 pub fn write_camera_recording(path: &Path, secs: f64, width: u32, height: u32) {
     let ty = "sensor_msgs/msg/CompressedImage";

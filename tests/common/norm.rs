@@ -1,6 +1,6 @@
 //! What the model trains on after normalisation: per-dimension statistics of the normalised
 //! actions of a dataset, over every valid step of every training sample.
-use fram::data::dataset::Dataset;
+use fram::data::Dataset;
 
 /// Per action dimension: (std of the normalised values, min, max of the raw values).
 pub fn normalized_action_stats(ds: &Dataset) -> Vec<(f64, f64, f64)> {
