@@ -58,15 +58,7 @@ fn train(config: &Path, run: &Path, args: &[&str]) -> (bool, String) {
 /// `scripts/setup-tensorboard.sh`) reads from the run's event files: scalars as tag → [(step,
 /// value)] and images as tag → [(step, width, height, decoded width, decoded height)].
 fn tensorboard(run: &Path) -> serde_json::Value {
-    let venv = std::env::var_os("FRAM_TB_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv-tb"));
-    let py = venv.join("bin/python");
-    assert!(
-        py.is_file(),
-        "no tensorboard venv at {}: run `bash scripts/setup-tensorboard.sh` (scripts/test.sh does)",
-        venv.display()
-    );
+    let py = common::venv_python("FRAM_TB_VENV", ".venv-tb", "scripts/setup-tensorboard.sh");
     let out = Command::new(py)
         .arg(root().join("scripts/tensorboard/read_events.py"))
         .arg(run)

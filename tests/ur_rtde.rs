@@ -11,22 +11,12 @@ use std::time::Duration;
 
 use fram::robot::{SimController, SimControllerConfig};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+mod common;
+use common::root;
 
 /// The venv's interpreter; a missing venv fails the test with what to run.
 fn python() -> PathBuf {
-    let venv = std::env::var_os("FRAM_UR_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv-ur"));
-    let py = venv.join("bin/python");
-    assert!(
-        py.is_file(),
-        "no ur_rtde venv at {}: run `bash scripts/setup-ur-rtde.sh` (scripts/test.sh does)",
-        venv.display()
-    );
-    py
+    common::venv_python("FRAM_UR_VENV", ".venv-ur", "scripts/setup-ur-rtde.sh")
 }
 
 /// A simulator on 127.0.0.`last` with the controller's standard ports.

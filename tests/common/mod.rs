@@ -17,6 +17,21 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// The interpreter of a venv of independent PyPI clients (`$var`, else `root/default`); a
+/// missing venv fails the test naming the script that makes it.
+pub fn venv_python(var: &str, default: &str, script: &str) -> PathBuf {
+    let venv = std::env::var_os(var)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(default));
+    let py = venv.join("bin/python");
+    assert!(
+        py.is_file(),
+        "no venv at {}: run `bash {script}` (scripts/test.sh does)",
+        venv.display()
+    );
+    py
+}
+
 /// The bundled real-simulator LIBERO demo file.
 pub fn fixture() -> PathBuf {
     root().join("tests/fixtures/libero/libero_spatial_task0_demo.hdf5")
