@@ -2,7 +2,7 @@
 //! processes, the evaluation scheduler with cross-worker policy batching, results, videos and
 //! demo replay.
 //!
-//! The submodules are private or crate-private; what users need is re-exported here, the
+//! The submodules are private; what users need is re-exported here, the
 //! generic names of `eval` and `plus` under clearer ones (`evaluate`, `EvalProgress`,
 //! `list_plus_episodes`). `results` stays a public namespace: the episode log and its
 //! statistics (`results::{read_log, merge, pending, shard, summarize, table}`) read better as
@@ -10,7 +10,7 @@
 mod collect;
 mod eval;
 mod plus;
-pub(crate) mod protocol;
+mod protocol;
 mod replay;
 pub mod results;
 mod suite;
