@@ -65,7 +65,7 @@ impl AugmentConfig {
     }
 
     /// Checks that every jitter strength is finite and `>= 0` (torchvision
-    /// rejects negative strengths too). [`draw`] treats an invalid strength
+    /// rejects negative strengths too). `draw` treats an invalid strength
     /// as 0, so call this when a config is loaded.
     pub fn validate(&self) -> Result<(), InvalidAugmentConfig> {
         for (field, value) in [

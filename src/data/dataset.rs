@@ -263,7 +263,7 @@ impl Dataset {
     }
 
     /// Per-dimension action and state statistics of the training split (see
-    /// [`crate::model::normalize`]).
+    /// [`crate::model::Normalization`]).
     pub fn normalization(&self) -> &Normalization {
         &self.norm
     }

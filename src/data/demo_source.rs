@@ -17,7 +17,7 @@ pub struct DemoActions {
     pub actions: Vec<f64>,
     pub width: usize,
     /// The demo's pose hash: what a label file's `source_pose_hash` combines (in demo order, by
-    /// [`crate::data::files::combine_hashes`]) to tell whether its labels are still this file's.
+    /// `crate::data::files::combine_hashes`) to tell whether its labels are still this file's.
     pub pose_hash: u64,
     /// 1 when `obs[t]` was recorded after `actions[t]` (official LIBERO files): frame t's chunk
     /// starts at `actions[t + 1]` and the last frame is not a sample. 0 otherwise.

@@ -1180,7 +1180,7 @@ fn plausible_cut(opcode: u8, len: u64, partial: &[u8]) -> bool {
 // Writing (tests and tools)
 
 /// Writing ROS 2 MCAP recordings, for tests (unit and end-to-end) and tools: the writer of
-/// [`crate::data::mcap_writer`] under its old names.
+/// `crate::data::mcap_writer` under its old names.
 pub mod testing {
     pub use crate::data::mcap_writer::{
         ChunkCompression, McapWriteError, McapWriter as RecordingWriter, WriterOptions,

@@ -149,7 +149,7 @@ impl DemoSource for RobotDemosFile {
         self.language_instruction()
     }
 
-    /// `actions` (`7A` wide) and the per-demo hash ([`demo_hash`] of `actions` and
+    /// `actions` (`7A` wide) and the per-demo hash (`demo_hash` of `actions` and
     /// `obs/joint_states`); each dataset is read once. Observations precede their actions.
     fn actions(&self, demo: &str) -> Result<DemoActions, DataError> {
         let (actions, width) = self.file.read_matrix(demo, "actions")?;
@@ -361,7 +361,7 @@ impl RobotDemosWriter {
     }
 
     /// Writes frame `t` of view `view` (arm order) of demo `demo`: an upright S×S RGB image.
-    /// Compresses it here; [`compress_frame`] + [`Self::write_frame`] do the same in two steps,
+    /// Compresses it here; `compress_frame` + [`Self::write_frame`] do the same in two steps,
     /// so that callers can compress frames in parallel.
     pub fn write_image(
         &mut self,
@@ -373,7 +373,7 @@ impl RobotDemosWriter {
         self.write_frame(demo, view, t, &compress_frame(img))
     }
 
-    /// Writes a frame that [`compress_frame`] made: the stored chunk as it is (HDF5's direct
+    /// Writes a frame that `compress_frame` made: the stored chunk as it is (HDF5's direct
     /// chunk write; readers see a deflate-filtered dataset as with [`Self::write_image`]).
     pub fn write_frame(
         &mut self,

@@ -199,8 +199,8 @@ impl BatchNorm2d {
     /// the running statistics (`r ← 0.9 r + 0.1 s`, unbiased variance), like torch. Eval mode:
     /// normalise with the running statistics.
     ///
-    /// On CPU f32 train mode runs the fused op of [`super::batchnorm`] and eval mode the one of
-    /// [`super::bn_eval`]; everything else (CUDA, f64, bf16/f16) the primitive implementation.
+    /// On CPU f32 train mode runs the fused op of `super::batchnorm` and eval mode the one of
+    /// `super::bn_eval`; everything else (CUDA, f64, bf16/f16) the primitive implementation.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train {
             if let Some(y) = self.eval_fused(x, None, false)? {
@@ -214,7 +214,7 @@ impl BatchNorm2d {
     }
 
     /// `relu(self.forward_t(x, train))`; in train mode on CPU f32 one fused op
-    /// ([`super::batchnorm::batch_norm_train_relu`]: one graph node instead of two, so one
+    /// (`super::batchnorm::batch_norm_train_relu`: one graph node instead of two, so one
     /// gradient accumulation and one pass each way fewer).
     pub fn forward_relu_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train {
@@ -229,7 +229,7 @@ impl BatchNorm2d {
     }
 
     /// `relu(self.forward_t(x, train) + skip)`, a residual block's end; on CPU f32 one fused op
-    /// ([`super::batchnorm::batch_norm_train_add_relu`] in train mode, [`super::bn_eval`] in
+    /// (`super::batchnorm::batch_norm_train_add_relu` in train mode, `super::bn_eval` in
     /// eval mode).
     pub fn forward_add_relu_t(&self, x: &Tensor, skip: &Tensor, train: bool) -> Result<Tensor> {
         if !train {
