@@ -66,7 +66,10 @@ pub fn text_encoder(
     cfg: &FramConfig,
     device: &Device,
 ) -> Result<TextEncoder, PolicyError> {
-    match spec.to_source().map_err(PolicyError::Spec)? {
+    match spec
+        .to_source()
+        .map_err(|e| PolicyError::Spec(e.to_string()))?
+    {
         Some(source) => {
             let enc = load_text_encoder(&source, device).map_err(Box::new)?;
             if enc.config() != &cfg.text {
@@ -343,7 +346,7 @@ pub fn build_from_file(
     let cfg = model;
     let model = Fram::new(cfg, vb)?;
     if let Some(spec) = &weights.resnet {
-        match spec.to_source().map_err(PolicyError::Spec)? {
+        match spec.to_source().map_err(|e| PolicyError::Spec(e.to_string()))? {
             Some(source) => {
                 crate::model::hub::init_resnet18(&varmap, "vision.trunk", &source)
                     .map_err(Box::new)?;

@@ -347,8 +347,7 @@ fn select_episodes(a: &EvalArgs, suite: Suite, setup: &WorkerSetup) -> Result<Se
             .into_iter()
             .map(String::from)
             .collect();
-        let episodes = sim::episode_list(&suites, a.tasks.as_deref(), a.episodes)
-            .map_err(anyhow::Error::msg)?;
+        let episodes = sim::episode_list(&suites, a.tasks.as_deref(), a.episodes)?;
         return Ok(Selection {
             episodes,
             categories: HashMap::new(),

@@ -103,9 +103,8 @@ impl WeightSourceSpec {
         }
     }
 
-    /// The source (`None`: random initialisation from `random_seed`), or a message saying what is
-    /// wrong.
-    pub fn to_source(&self) -> Result<Option<WeightSource>, String> {
+    /// The source (`None`: random initialisation from `random_seed`).
+    pub fn to_source(&self) -> Result<Option<WeightSource>, InvalidWeightSpec> {
         match (&self.repo, &self.dir, self.random_seed) {
             (Some(repo), None, None) => Ok(Some(WeightSource::Hub {
                 repo: repo.clone(),
@@ -113,12 +112,15 @@ impl WeightSourceSpec {
             })),
             (None, Some(dir), None) => Ok(Some(WeightSource::Dir(dir.clone()))),
             (None, None, Some(_)) => Ok(None),
-            _ => Err(
-                "weights need exactly one of `repo` (+ `revision`), `dir` or `random_seed`".into(),
-            ),
+            _ => Err(InvalidWeightSpec),
         }
     }
 }
+
+/// A [`WeightSourceSpec`] that names no source or more than one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("weights need exactly one of `repo` (+ `revision`), `dir` or `random_seed`")]
+pub struct InvalidWeightSpec;
 
 /// The two file paths of a checkpoint named by either of them or by their common stem.
 pub fn paths(name: &Path) -> (PathBuf, PathBuf) {

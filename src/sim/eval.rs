@@ -86,27 +86,39 @@ pub enum LanguageSource {
     PerTask(HashMap<(String, usize), String>),
 }
 
+/// Why [`episode_list`] cannot list the episodes asked for.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum EpisodeListError {
+    #[error("unknown suite {suite:?} (expected one of {known}, all, plus)")]
+    UnknownSuite { suite: String, known: String },
+    #[error("--tasks: {suite} has tasks 0..{last}, got {got}")]
+    NoSuchTask {
+        suite: String,
+        last: usize,
+        got: usize,
+    },
+}
+
 /// Builds the episode list: every requested task of every suite, initial states 0..episodes.
 pub fn episode_list(
     suites: &[String],
     tasks: Option<&[usize]>,
     episodes: usize,
-) -> Result<Vec<EpisodeKey>, String> {
+) -> Result<Vec<EpisodeKey>, EpisodeListError> {
     let mut out = Vec::new();
     for suite in suites {
-        let n = task_count(suite).ok_or_else(|| {
-            format!(
-                "unknown suite {suite:?} (expected one of {}, all, plus)",
-                SUITES.map(|s| s.0).join(", ")
-            )
+        let n = task_count(suite).ok_or_else(|| EpisodeListError::UnknownSuite {
+            suite: suite.clone(),
+            known: SUITES.map(|s| s.0).join(", "),
         })?;
         let ids: Vec<usize> = match tasks {
             Some(t) => {
                 if let Some(bad) = t.iter().find(|i| **i >= n) {
-                    return Err(format!(
-                        "--tasks: {suite} has tasks 0..{}, got {bad}",
-                        n - 1
-                    ));
+                    return Err(EpisodeListError::NoSuchTask {
+                        suite: suite.clone(),
+                        last: n - 1,
+                        got: *bad,
+                    });
                 }
                 t.to_vec()
             }
@@ -685,6 +697,7 @@ mod tests {
         assert_eq!(all.len(), 100 * 50);
         assert!(episode_list(&["libero_spatial".into()], Some(&[10]), 1)
             .expect_err("range")
+            .to_string()
             .contains("0..9"));
         assert!(episode_list(&["libero_100".into()], None, 1).is_err());
     }

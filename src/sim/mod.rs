@@ -23,8 +23,8 @@ pub use collect::{
 };
 // Policy evaluation on LIBERO.
 pub use eval::{
-    episode_list, run as evaluate, EvalError, EvalSettings, Fault, LanguageSource,
-    Progress as EvalProgress,
+    episode_list, run as evaluate, EpisodeListError, EvalError, EvalSettings, Fault,
+    LanguageSource, Progress as EvalProgress,
 };
 // LIBERO-Plus episodes and their perturbation categories.
 pub use plus::{
