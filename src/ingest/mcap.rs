@@ -36,6 +36,7 @@ use crate::geometry::Ur5e;
 use crate::ingest::ur_track::{self, held, joints_at, nearest_at, pose_at, segments, Pick};
 use crate::label::job::{label_header, write_label_file, JobError, LabelledFile};
 use crate::label::{label_demo, LabelConfig, LabelError, Scene, ViewCamera, ViewMount};
+use crate::util::PathIoError;
 
 /// What can go wrong turning one recording into training data.
 #[derive(Debug, thiserror::Error)]
@@ -77,12 +78,8 @@ pub enum McapJobError {
     NoFrames { file: String, why: String },
     #[error("{0} already exists; choose another --out (fram-label mcap never overwrites)")]
     Exists(String),
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] PathIoError),
 }
 
 /// Settings of a recording labelling run.
@@ -653,10 +650,7 @@ fn build_demo(
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> McapJobError + '_ {
-    move |source| McapJobError::Io {
-        path: path.display().to_string(),
-        source,
-    }
+    move |source| PathIoError::at(path)(source).into()
 }
 
 /// Each arm's camera model for the square crop of `image_size` the training data stores.

@@ -13,6 +13,7 @@ use crate::data::DemoSource;
 use crate::geometry::{rotation::from_axis_angle, MjcfError};
 use crate::label::preview;
 use crate::label::{label_demo, EeTrack, LabelConfig, LabelError, RobotNames, Scene};
+use crate::util::PathIoError;
 use crate::viz::VizError;
 
 /// What can go wrong labelling one file.
@@ -38,12 +39,8 @@ pub enum JobError {
     Convention { file: String, found: String },
     #[error("{file}: contains no demo_* groups under data/")]
     NoDemos { file: String },
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] PathIoError),
     #[error(transparent)]
     Viz(#[from] VizError),
     #[error(transparent)]
@@ -51,10 +48,7 @@ pub enum JobError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JobError + '_ {
-    move |source| JobError::Io {
-        path: path.display().to_string(),
-        source,
-    }
+    move |source| PathIoError::at(path)(source).into()
 }
 
 /// Settings of a labelling run.

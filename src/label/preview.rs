@@ -8,6 +8,7 @@ use crate::data::labels_file::{DemoLabels, LabelHeader};
 use crate::data::DemoSource;
 use crate::geometry::layout::POINT_DIM;
 use crate::label::job::JobError;
+use crate::util::PathIoError;
 use crate::viz::{render_panel, side_by_side, Panel, Style, TrajPoint};
 
 /// Render frame `t` of a labelled demo: one panel per view, side by side.
@@ -90,10 +91,7 @@ pub fn write_previews(
         .unwrap_or(&header.source)
         .to_owned();
     let dir = out_dir.join("previews").join(stem);
-    std::fs::create_dir_all(&dir).map_err(|source| JobError::Io {
-        path: dir.display().to_string(),
-        source,
-    })?;
+    std::fs::create_dir_all(&dir).map_err(|e| JobError::from(PathIoError::at(&dir)(e)))?;
     let mut written = Vec::new();
     for (d, t) in frames {
         let demo = &labelled[d];

@@ -35,6 +35,7 @@ use crate::train::config::ConfigFile;
 use crate::train::optim::{Adam, AdamConfig, Ema};
 use crate::train::tensorboard::{trajectory_picture, EventWriter};
 use crate::util::rng::SplitMix64;
+use crate::util::PathIoError;
 
 /// Why training stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -45,14 +46,8 @@ pub enum TrainError {
     Model(#[from] PolicyError),
     #[error("{0}")]
     Candle(#[from] candle_core::Error),
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
     #[error(transparent)]
-    Events(#[from] crate::util::path_io::PathIoError),
+    Io(#[from] PathIoError),
     #[error("{0}")]
     Invalid(String),
     #[error("step {step}: {term} is {value}; stopped, the last good checkpoint is kept")]
@@ -60,10 +55,7 @@ pub enum TrainError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io {
-        path: path.display().to_string(),
-        source,
-    }
+    move |source| PathIoError::at(path)(source).into()
 }
 
 /// Options of one invocation.
