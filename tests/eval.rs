@@ -74,6 +74,13 @@ fn a_real_episode_is_recorded_summarised_and_skipped_on_rerun() {
     )
     .expect("json");
     assert_eq!(summary["episodes"], 1, "{summary}");
+    // The protocol is in the record, the summary and the run's identity.
+    assert_eq!(r.protocol, "fram");
+    assert_eq!(
+        summary["protocols"],
+        serde_json::json!(["fram"]),
+        "{summary}"
+    );
     assert!(out.join("summary.md").exists());
     let table = String::from_utf8_lossy(&first.stdout);
     assert!(
@@ -104,6 +111,42 @@ fn a_real_episode_is_recorded_summarised_and_skipped_on_rerun() {
     assert_eq!(
         std::fs::read(out.join("episodes.jsonl")).expect("log"),
         before
+    );
+    // Another protocol into the same directory would mix them: refused, naming the field.
+    let other = episodes_cmd(&ckpt, &out, 1, &["--protocol", "openpi"])
+        .output()
+        .expect("fram-eval runs");
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success() && err.contains("protocol"), "{err}");
+}
+
+#[test]
+fn another_protocol_is_recorded_and_its_steps_per_chunk_are_checked() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let ckpt = tiny_checkpoint(tmp.path(), Arms::Libero);
+    let bad = episodes_cmd(&ckpt, &tmp.path().join("bad"), 1, &["--execute-steps", "0"])
+        .output()
+        .expect("fram-eval runs");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("--execute-steps must be 1..="),
+        "{err}"
+    );
+    let out = tmp.path().join("openpi");
+    let _ = short_episode(
+        &ckpt,
+        &out,
+        &["--protocol", "openpi", "--execute-steps", "4"],
+    );
+    let recs = records(&out);
+    assert_eq!(recs.len(), 1, "{recs:?}");
+    assert_eq!((recs[0].protocol.as_str(), recs[0].steps), ("openpi", 16));
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).expect("run.json"))
+            .expect("json");
+    assert_eq!(
+        (&run["protocol"], &run["execute_steps"]),
+        (&serde_json::json!("openpi"), &serde_json::json!(4))
     );
 }
 

@@ -81,13 +81,23 @@ struct EvalArgs {
     /// Write videos of the first N episodes of each task (MP4 with ffmpeg, else GIF).
     #[arg(long, default_value_t = 0)]
     video: usize,
-    /// No-op steps after the reset before the policy acts.
-    #[arg(long, default_value_t = 20)]
-    settle_steps: usize,
-    /// Step limit per episode (default: the paper's 330 Spatial, 330 Object, 350 Goal, 570 Long;
-    /// 400 for LIBERO-90).
+    /// Evaluation protocol: the settle steps, step limits, steps per chunk and render size of
+    /// the paper (fram), openpi, OpenVLA-OFT or LeRobot LIBERO evaluations (README: Evaluation
+    /// protocols). Recorded in every episode and the summary.
+    #[arg(long, value_enum, default_value_t = sim::Protocol::Fram)]
+    protocol: sim::Protocol,
+    /// No-op steps after the reset before the policy acts (default: the protocol's; fram 20,
+    /// the others 10).
+    #[arg(long)]
+    settle_steps: Option<usize>,
+    /// Step limit per episode (default: the protocol's; fram: the paper's 330 Spatial, 330
+    /// Object, 350 Goal, 570 Long, 400 LIBERO-90).
     #[arg(long)]
     max_steps: Option<usize>,
+    /// Steps of each predicted chunk executed before observing again, 1..=H (default: the
+    /// protocol's; fram: the whole chunk).
+    #[arg(long)]
+    execute_steps: Option<usize>,
     /// Evaluate only shard i of N (deterministic split of the episode list), e.g. 0/4.
     #[arg(long)]
     shard: Option<String>,
@@ -311,8 +321,10 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
         checkpoint: &ckpt,
         benchmark: if plus { "libero-plus" } else { "libero" },
         plus_classification: sel.classification_source.clone(),
-        settle_steps: a.settle_steps,
+        protocol: a.protocol.name(),
+        settle_steps: a.settle_steps.unwrap_or(a.protocol.settle_steps()),
         max_steps: a.max_steps,
+        execute_steps: a.execute_steps,
         seed: a.seed,
     }
     .to_json()?;
@@ -419,7 +431,16 @@ fn run_pending(
 ) -> Result<()> {
     let policy = Policy::from_checkpoint(ckpt, &candle_core::Device::Cpu)
         .with_context(|| format!("loading checkpoint {}", ckpt.display()))?;
-    let render_size = render_size_for(plus, &policy, ckpt);
+    let h = policy.config().horizon;
+    if a.execute_steps.is_some_and(|n| n == 0 || n > h) {
+        bail!("--execute-steps must be 1..={h}, the checkpoint's chunk length H");
+    }
+    // LIBERO-Plus keeps its own render size (its sensor noise needs it); the other protocols
+    // render at theirs and the policy resizes.
+    let render_size = match (plus, a.protocol.render_size()) {
+        (false, Some(n)) => Some(n),
+        _ => render_size_for(plus, &policy, ckpt),
+    };
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;
@@ -438,8 +459,10 @@ fn run_pending(
     let settings = EvalSettings {
         episodes: pending,
         workers: a.workers,
-        settle_steps: a.settle_steps,
+        protocol: a.protocol,
+        settle_steps: a.settle_steps.unwrap_or(a.protocol.settle_steps()),
         max_steps: a.max_steps,
+        execute_steps: a.execute_steps,
         video: a.video,
         video_dir: a.out.join("videos"),
         seed: a.seed,

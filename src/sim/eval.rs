@@ -17,19 +17,8 @@ use super::video::{Overlay, VideoFrame, VideoWriter};
 use super::worker::{camera_for_view, Obs, Render, SimWorkerError, TaskInfo, Worker, WorkerSetup};
 use crate::policy::{Policy, PolicyError, PolicyObservation, PolicyOutput};
 
+use super::preset::Protocol;
 use super::suite::SUITES;
-
-/// The paper's step limits (policy steps after settling): 330 Spatial, 330 Object, 350 Goal,
-/// 570 Long; LIBERO-90 uses 400 (as OpenVLA's evaluation).
-pub fn default_max_steps(suite: &str) -> Option<usize> {
-    Some(match suite {
-        "libero_spatial" | "libero_object" => 330,
-        "libero_goal" => 350,
-        "libero_10" => 570,
-        "libero_90" => 400,
-        _ => return None,
-    })
-}
 
 pub fn task_count(suite: &str) -> Option<usize> {
     SUITES.iter().find(|(s, _)| *s == suite).map(|(_, n)| *n)
@@ -53,9 +42,14 @@ pub enum Fault {
 pub struct EvalSettings {
     pub episodes: Vec<EpisodeKey>,
     pub workers: usize,
+    /// The protocol the records are marked with; its step limits and steps per chunk apply
+    /// where `max_steps` and `execute_steps` are not set.
+    pub protocol: Protocol,
     pub settle_steps: usize,
-    /// Overrides the per-suite default when set.
+    /// Overrides the protocol's per-suite limit when set.
     pub max_steps: Option<usize>,
+    /// Steps of each chunk executed before observing again (1..=H); overrides the protocol's.
+    pub execute_steps: Option<usize>,
     /// Videos for the first `video` initial states of each task.
     pub video: usize,
     pub video_dir: PathBuf,
@@ -242,8 +236,14 @@ fn attempt(
     let max_steps = sh
         .settings
         .max_steps
-        .or_else(|| default_max_steps(&key.suite))
+        .or_else(|| sh.settings.protocol.max_steps(&key.suite))
         .unwrap_or(400);
+    let per_chunk = sh
+        .settings
+        .execute_steps
+        .or(sh.settings.protocol.execute_steps())
+        .unwrap_or(sh.horizon)
+        .clamp(1, sh.horizon);
     let want_video = key.init_state < sh.settings.video;
     let mut frames: Vec<VideoFrame> = Vec::new();
     let (mut steps, mut chunk, mut success) = (0usize, 0usize, false);
@@ -282,7 +282,7 @@ fn attempt(
                 }),
             });
         }
-        let n = sh.horizon.min(max_steps - steps).min(out.actions.len());
+        let n = per_chunk.min(max_steps - steps).min(out.actions.len());
         let actions: Vec<[f32; 7]> = out.actions[..n]
             .iter()
             .map(|a| std::array::from_fn(|j| a.get(j).copied().unwrap_or(0.0)))
@@ -627,6 +627,7 @@ fn episode(
     let mut retries = 0u32;
     loop {
         let mut rec = EpisodeRecord::new(key);
+        rec.protocol = sh.settings.protocol.name().to_string();
         // What is known before the environment is built (LIBERO-Plus's list); OPEN replaces
         // the task name.
         let task = (key.suite.clone(), key.task_id);
@@ -704,10 +705,10 @@ mod tests {
 
     #[test]
     fn paper_step_limits() {
-        assert_eq!(default_max_steps("libero_spatial"), Some(330));
-        assert_eq!(default_max_steps("libero_object"), Some(330));
-        assert_eq!(default_max_steps("libero_goal"), Some(350));
-        assert_eq!(default_max_steps("libero_10"), Some(570));
+        assert_eq!(Protocol::Fram.max_steps("libero_spatial"), Some(330));
+        assert_eq!(Protocol::Fram.max_steps("libero_object"), Some(330));
+        assert_eq!(Protocol::Fram.max_steps("libero_goal"), Some(350));
+        assert_eq!(Protocol::Fram.max_steps("libero_10"), Some(570));
     }
 
     #[test]

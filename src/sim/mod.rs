@@ -10,6 +10,7 @@
 mod collect;
 mod eval;
 mod plus;
+mod preset;
 mod protocol;
 mod replay;
 pub mod results;
@@ -32,6 +33,7 @@ pub use plus::{
     PlusTask, PLUS_IMAGE_SIZE,
 };
 // Replaying demos in the simulator.
+pub use preset::Protocol;
 pub use replay::{replay, DemoReplay, ReplayError, ReplayOptions, ReplayReport};
 pub use suite::Suite;
 // The simulator worker processes.

@@ -16,8 +16,11 @@ pub struct RunIdentity<'a> {
     pub benchmark: &'a str,
     /// Where LIBERO-Plus's perturbation categories came from (null for LIBERO).
     pub plus_classification: serde_json::Value,
+    /// `fram-eval --protocol`.
+    pub protocol: &'a str,
     pub settle_steps: usize,
     pub max_steps: Option<usize>,
+    pub execute_steps: Option<usize>,
     pub seed: u64,
 }
 
@@ -39,8 +42,10 @@ impl RunIdentity<'_> {
             "checkpoint_json": description,
             "benchmark": self.benchmark,
             "plus_classification": self.plus_classification,
+            "protocol": self.protocol,
             "settle_steps": self.settle_steps,
             "max_steps": self.max_steps,
+            "execute_steps": self.execute_steps,
             "seed": self.seed,
         }))
     }

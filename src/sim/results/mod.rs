@@ -201,6 +201,14 @@ pub struct EpisodeRecord {
     /// What went wrong (`error`) or what is missing (`unavailable`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// The evaluation protocol (`fram-eval --protocol`; logs written before it existed are
+    /// `fram`'s).
+    #[serde(default = "fram_protocol")]
+    pub protocol: String,
+}
+
+fn fram_protocol() -> String {
+    "fram".into()
 }
 
 impl EpisodeRecord {
@@ -222,6 +230,7 @@ impl EpisodeRecord {
             policy_s: 0.0,
             category: None,
             error: None,
+            protocol: fram_protocol(),
         }
     }
 
@@ -285,6 +294,7 @@ mod tests {
             policy_s: 1.0,
             category: None,
             error: (outcome == Outcome::Error).then(|| "worker died twice".to_string()),
+            protocol: "fram".into(),
         }
     }
 
@@ -813,8 +823,10 @@ mod tests {
             checkpoint: &ckpt,
             benchmark: "libero",
             plus_classification: serde_json::Value::Null,
+            protocol: "fram",
             settle_steps: 10,
             max_steps: None,
+            execute_steps: None,
             seed,
         };
         let out = dir.path().join("out");

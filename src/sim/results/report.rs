@@ -119,6 +119,15 @@ fn time_line(t: &TimeBreakdown) -> String {
 fn warning_lines(s: &Summary) -> Vec<String> {
     let p = &s.average.pooled;
     let mut v = Vec::new();
+    match s.protocols.as_slice() {
+        [] => {}
+        [one] => v.push(format!("Protocol: {one}.")),
+        many => v.push(format!(
+            "WARNING: the records mix evaluation protocols ({}); their success rates are not \
+             comparable with one another or with any one project's.",
+            many.join(", ")
+        )),
+    }
     if p.errors > 0 {
         v.push(format!(
             "WARNING: {} episode{} ended in an error (failed twice) and {} not counted: the \

@@ -164,6 +164,10 @@ pub struct Summary {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub categories: Option<CategoryTable>,
     pub time: TimeBreakdown,
+    /// The evaluation protocols of the records (`fram-eval --protocol`), sorted; more than one
+    /// means the numbers above are not comparable with any one project's.
+    #[serde(default)]
+    pub protocols: Vec<String>,
 }
 
 /// Sort key of a suite: LIBERO's order first, then others by name.
@@ -282,5 +286,11 @@ pub fn summarize(records: &[EpisodeRecord]) -> Summary {
         average,
         categories,
         time,
+        protocols: records
+            .iter()
+            .map(|r| r.protocol.clone())
+            .collect::<BTreeSet<String>>()
+            .into_iter()
+            .collect(),
     }
 }
