@@ -298,6 +298,13 @@ struct Selection {
     classification_source: serde_json::Value,
 }
 
+impl EvalArgs {
+    /// `--settle-steps`, else the protocol's.
+    fn settle_steps(&self) -> usize {
+        self.settle_steps.unwrap_or(self.protocol.settle_steps())
+    }
+}
+
 fn evaluate(a: EvalArgs) -> Result<ExitCode> {
     let Some(ckpt) = a.checkpoint.clone() else {
         bail!("--checkpoint is required (a NAME with NAME.safetensors and NAME.json)");
@@ -322,7 +329,7 @@ fn evaluate(a: EvalArgs) -> Result<ExitCode> {
         benchmark: if plus { "libero-plus" } else { "libero" },
         plus_classification: sel.classification_source.clone(),
         protocol: a.protocol.name(),
-        settle_steps: a.settle_steps.unwrap_or(a.protocol.settle_steps()),
+        settle_steps: a.settle_steps(),
         max_steps: a.max_steps,
         execute_steps: a.execute_steps,
         seed: a.seed,
@@ -435,6 +442,15 @@ fn run_pending(
     if a.execute_steps.is_some_and(|n| n == 0 || n > h) {
         bail!("--execute-steps must be 1..={h}, the checkpoint's chunk length H");
     }
+    // A protocol's own steps per chunk must fit the checkpoint's chunk too (not cut silently).
+    if let (None, Some(n)) = (a.execute_steps, a.protocol.execute_steps()) {
+        if n > h {
+            bail!(
+                "--protocol {} executes {n} steps per chunk but the checkpoint's chunk length H is {h}; pass --execute-steps 1..={h}",
+                a.protocol.name()
+            );
+        }
+    }
     // LIBERO-Plus keeps its own render size (its sensor noise needs it); the other protocols
     // render at theirs and the policy resizes.
     let render_size = match (plus, a.protocol.render_size()) {
@@ -460,7 +476,7 @@ fn run_pending(
         episodes: pending,
         workers: a.workers,
         protocol: a.protocol,
-        settle_steps: a.settle_steps.unwrap_or(a.protocol.settle_steps()),
+        settle_steps: a.settle_steps(),
         max_steps: a.max_steps,
         execute_steps: a.execute_steps,
         video: a.video,

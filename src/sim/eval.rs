@@ -704,14 +704,6 @@ mod tests {
     }
 
     #[test]
-    fn paper_step_limits() {
-        assert_eq!(Protocol::Fram.max_steps("libero_spatial"), Some(330));
-        assert_eq!(Protocol::Fram.max_steps("libero_object"), Some(330));
-        assert_eq!(Protocol::Fram.max_steps("libero_goal"), Some(350));
-        assert_eq!(Protocol::Fram.max_steps("libero_10"), Some(570));
-    }
-
-    #[test]
     fn episode_seeds_differ_by_episode_and_chunk() {
         let k = |t, i| EpisodeKey {
             suite: "libero_spatial".into(),

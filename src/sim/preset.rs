@@ -82,8 +82,15 @@ mod tests {
     use super::*;
 
     #[test]
-    fn presets_follow_each_projects_evaluation_code() {
+    fn paper_step_limits() {
+        assert_eq!(Protocol::Fram.max_steps("libero_spatial"), Some(330));
+        assert_eq!(Protocol::Fram.max_steps("libero_object"), Some(330));
+        assert_eq!(Protocol::Fram.max_steps("libero_goal"), Some(350));
         assert_eq!(Protocol::Fram.max_steps("libero_10"), Some(570));
+    }
+
+    #[test]
+    fn presets_follow_each_projects_evaluation_code() {
         assert_eq!(Protocol::Openpi.max_steps("libero_spatial"), Some(220));
         assert_eq!(Protocol::Lerobot.max_steps("libero_spatial"), Some(280));
         assert_eq!(Protocol::Oft.max_steps("libero_goal"), Some(300));

@@ -95,8 +95,7 @@ impl EventWriter {
     /// One event at `step` with `img` (PNG-encoded) under `tag`.
     pub fn image(&mut self, step: u64, tag: &str, img: &RgbImage) -> Result<(), PathIoError> {
         let mut png = Vec::new();
-        image::DynamicImage::ImageRgb8(img.clone())
-            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
             .map_err(|e| {
                 PathIoError::doing(&self.path, "encode a PNG for")(std::io::Error::other(e))
             })?;
